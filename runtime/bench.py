@@ -121,6 +121,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--realtime-s", type=float, default=None, metavar="S", help="one-drone run length")
     parser.add_argument("--cpus", default="0,1", help="CPUs to pin everything to (default %(default)s)")
+    parser.add_argument(
+        "--nice",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run everything at this niceness (e.g. -10, as root: ahead of other work on a shared "
+        "machine, as on a dedicated box); the load beside it is reported either way",
+    )
     parser.set_defaults(run=run)
 
 
@@ -138,6 +146,11 @@ def run(args: argparse.Namespace) -> int:
         raise QuadnetError("--fleet-start must be >= 1 and <= --fleet-max")
     cpus = _cpus(args.cpus)
     pin(0, cpus)  # this process; every child is pinned too (benchrun.Child)
+    if args.nice:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, args.nice)  # inherited by every child
+        except PermissionError as exc:
+            raise QuadnetError(f"--nice {args.nice}: not permitted (a negative niceness needs root)") from exc
     for path in (REALTIME_FLIGHT, *TEST_FLIGHTS.values()):
         if not path.is_file():
             raise QuadnetError(
@@ -149,7 +162,9 @@ def run(args: argparse.Namespace) -> int:
     t_start = time.monotonic()
     report: dict = {
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
-        "command": "runtime bench" + (" --quick" if args.quick else ""),
+        "command": "runtime bench"
+        + (" --quick" if args.quick else "")
+        + (f" --nice {args.nice}" if args.nice else ""),
         "quick": bool(args.quick),
         "machine": _machine(cpus),
         "versions": _versions(),
@@ -260,6 +275,7 @@ def _machine(cpus: tuple[int, ...]) -> dict:
     except OSError:
         pass
     return {
+        "niceness": os.getpriority(os.PRIO_PROCESS, 0),
         "cpu_model": model,
         "cores": os.cpu_count(),
         "pinned_cpus": list(cpus),
@@ -525,8 +541,8 @@ def format_table(report: dict) -> str:
     v = report["versions"]
     lines = [
         f"QuadNet-MIMU runtime bench, {report['date']} ({report['command']})",
-        f"machine: {m['cpu_model']}, {m['cores']} cores, pinned to CPUs {m['pinned_cpus']}, load average "
-        f"{m['load_average_1m_at_start']} at start",
+        f"machine: {m['cpu_model']}, {m['cores']} cores, pinned to CPUs {m['pinned_cpus']}, niceness "
+        f"{m['niceness']}, load average {m['load_average_1m_at_start']} at start",
         f"python {v['python']}, onnxruntime {v['onnxruntime']}, zenoh {v['zenoh']}, numpy {v['numpy']}, "
         f"torch {v['torch'] or 'not installed'}",
         "",

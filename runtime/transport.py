@@ -25,12 +25,14 @@ from runtime.errors import QuadnetError
 from runtime.settings import ZenohSettings
 
 LOOPBACK = "127.0.0.1"
-# Zenoh's own threads on a small box: accept, receive, send and routing on the one tokio worker of its
-# "app" runtime (zenoh-runtime's documented ZENOH_RUNTIME handover) instead of six threads handing every
-# message from the socket-polling thread to a receive thread (measured on 2 cores: about a quarter less
-# Zenoh CPU per sample at real time). A ZENOH_RUNTIME set by the user wins; Zenoh reads it once, when the
-# process opens its first session.
-ZENOH_RUNTIME_TUNED = "(acc: (handover: app), rx: (handover: app), tx: (handover: app), net: (handover: app))"
+# Zenoh's own threads on a small box: the socket accepting runtime handed over to the receive runtime,
+# which gets one worker thread (zenoh-runtime's documented ZENOH_RUNTIME; defaults: 2 receive threads and
+# a separate acceptor thread handing every message across), measured on 2 cores: about a quarter less
+# Zenoh CPU per sample at real time. Sending stays on its own runtime: a receive thread can block on the
+# runtime's full FIFO (back-pressure), and sending must go on meanwhile (all on one thread, the worker's
+# estimates and Zenoh's receiving wait for each other: measured, a 100-drone fleet stalled for seconds).
+# A ZENOH_RUNTIME set by the user wins; Zenoh reads it once, when the process opens its first session.
+ZENOH_RUNTIME_TUNED = "(acc: (handover: rx), rx: (worker_threads: 1))"
 
 
 def free_port() -> int:
