@@ -10,7 +10,8 @@ loopback Zenoh (``runtime.benchrun``). The figures, in the order measured:
   that the runtime never imports torch; skipped with a line when torch is not installed);
 - int8 accuracy: per-epoch RMSE of int8 next to float32 on the test flights (offline runner);
 - one drone at real time: path_04 looped (clocks continued) for >= 300 epochs: end-to-end latency
-  p50/p90/p99/max, runtime CPU per flight second, peak RSS;
+  p50/p90/p99/max, runtime CPU per flight second, peak RSS; then a shorter run of the same with
+  ``--no-streaming`` (the whole models at each close: the figures before the streaming pairs);
 - the same at 20x replay speed;
 - fleet: N drones (distinct ids, spread over a few publisher processes, different flights, starts spread
   over one epoch) into one runtime for 60 s each step; N goes up from 100 while a step holds, down when
@@ -33,7 +34,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
@@ -67,6 +68,7 @@ class Plan:
     """How long each part runs (the default fits 15 minutes on 2 cores; ``--quick``: seconds)."""
 
     realtime_s: float = 305.0  # one drone at real time: >= 300 epochs of 1 s
+    whole_s: float = 125.0  # the same with --no-streaming, for the side-by-side
     fast_speed: float = 20.0
     fast_s: float = 305.0  # flight seconds at fast_speed
     inference_calls: int = 400
@@ -83,6 +85,7 @@ class Plan:
 
 QUICK = Plan(
     realtime_s=5.0,
+    whole_s=5.0,
     fast_s=30.0,
     inference_calls=40,
     torch_budget_s=1.0,
@@ -184,6 +187,11 @@ def run(args: argparse.Namespace) -> int:
     )
     report["realtime"] = realtime.as_dict()
     say(_scenario_line(realtime))
+    say(f"one drone at real time, whole models at each close (--no-streaming): {plan.whole_s:.0f} s")
+    whole = _scenario("realtime-whole", 1, (REALTIME_FLIGHT,), 1.0, plan.whole_s, 0.0, args.models, plan)
+    whole = run_scenario(replace(whole, streaming=False), work, cpus)
+    report["realtime_no_streaming"] = whole.as_dict()
+    say(_scenario_line(whole))
     say(f"one drone at {plan.fast_speed:g}x: {plan.fast_s:.0f} s of flight")
     fast = run_scenario(
         _scenario("fast", 1, (REALTIME_FLIGHT,), plan.fast_speed, plan.fast_s, 0.0, args.models, plan),
@@ -361,6 +369,7 @@ def _inference(models_dir: Path, plan: Plan, work: Path, say: _Say) -> dict:
             pairs.append((f32.height, i8.height if i8 and i8.height else None))
         for m32, m8 in pairs:
             calls = {"float32": m32} | ({"int8": m8} if m8 is not None else {})
+            calls |= _streaming_calls(m32.stream, x)  # type: ignore[attr-defined]
             timing = _time_interleaved(calls, x, plan.inference_calls)  # type: ignore[arg-type]
             name = m32.entry.name  # type: ignore[attr-defined]
             f32_us = timing["float32"]["p50_us"]
@@ -370,10 +379,17 @@ def _inference(models_dir: Path, plan: Plan, work: Path, say: _Say) -> dict:
                 "onnxruntime_float32_us": f32_us,
                 "onnxruntime_int8_us": i8_us,
                 "int8_speedup": f32_us / i8_us if i8_us else None,
+                "streaming_prefix_us": timing.get("prefix", {}).get("p50_us"),
+                "streaming_close_us": timing.get("close", {}).get("p50_us"),
                 "timing": timing,
             }
             torch_jobs.append((name, m32.entry.path, x))  # type: ignore[attr-defined]
             int8_line = f"int8 {i8_us:.0f} us ({f32_us / i8_us:.2f}x)" if i8_us else "int8: no model"
+            if "close" in timing:
+                int8_line += (
+                    f", streaming prefix {timing['prefix']['p50_us']:.0f} us + close "
+                    f"{timing['close']['p50_us']:.0f} us"
+                )
             say(f"inference {name}: onnxruntime float32 {f32_us:.0f} us/window, {int8_line}")
     torch = _torch_vs_onnx(torch_jobs, plan, work)
     for name, path, _x in torch_jobs:
@@ -386,6 +402,21 @@ def _inference(models_dir: Path, plan: Plan, work: Path, say: _Say) -> dict:
             else f"inference {name}: torch {t['skipped']}"
         )
     return out
+
+
+def _streaming_calls(stream: object, x: np.ndarray) -> dict[str, Callable[[np.ndarray], object]]:
+    """The streaming pair's two calls on a window of ``x`` (the close on that window's own states)."""
+    if stream is None:
+        return {}
+    states = [stream.prefix(np.ascontiguousarray(x[i : i + 1, :, :-1])) for i in range(len(x))]  # type: ignore[attr-defined]
+
+    def index(w: np.ndarray) -> int:
+        return (w.ctypes.data - x.ctypes.data) // x.strides[0]
+
+    return {
+        "prefix": lambda w: stream.prefix(np.ascontiguousarray(w[:, :, :-1])),  # type: ignore[attr-defined]
+        "close": lambda w: stream.close(np.ascontiguousarray(w[:, :, -1:]), states[index(w)]),  # type: ignore[attr-defined]
+    }
 
 
 def _torch_vs_onnx(jobs: list[tuple[str, Path, np.ndarray]], plan: Plan, work: Path) -> dict:
@@ -549,23 +580,28 @@ def format_table(report: dict) -> str:
         f"{'run':<22} {'epochs':>7} {'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8} {'max ms':>8} "
         f"{'CPU/drone':>10} {'RSS MB':>7} {'lost':>5} {'other load':>11}",
     ]
-    runs = [report["realtime"], report["fast"]]
+    runs = [report["realtime"], report["realtime_no_streaming"], report["fast"]]
     held = report["fleet"].get("held_step")
     if held:
         runs.append(held)
     for r in runs:
         lat = r["latency_ms"]
         label = f"{r['drones']} drone{'s' if r['drones'] > 1 else ''} @ {r['speed']:g}x"
+        if r["name"] == "realtime-whole":
+            label += ", whole"
         lines.append(
             f"{label:<22} {lat['count']:>7} {lat['p50']:>8.2f} {lat['p90']:>8.2f} {lat['p99']:>8.2f} "
             f"{lat['max']:>8.2f} {r['cpu_s_per_flight_s_per_drone'] * 100:>9.2f}% {r['peak_rss_mb']:>7.0f} "
             f"{r['lost']:>5} {r['other_load_cores']:>8.2f} cores"
         )
-    lines.append("  (CPU/drone: runtime CPU seconds per flight second per drone, % of one core)")
+    lines.append(
+        "  (CPU/drone: runtime CPU seconds per flight second per drone, % of one core; whole: "
+        "--no-streaming, the whole models at each close)"
+    )
     lines.append("")
     lines.append(
         f"{'model (batch 1)':<24} {'onnx f32 us':>12} {'onnx int8 us':>13} {'int8 x':>7} {'torch us':>9} "
-        f"{'torch/onnx':>11}"
+        f"{'torch/onnx':>11} {'close us':>9}"
     )
     for name, e in report["inference"]["models"].items():
         t = e["torch"]
@@ -573,7 +609,9 @@ def format_table(report: dict) -> str:
         sp = f"{e['int8_speedup']:>7.2f}" if e["int8_speedup"] is not None else f"{'-':>7}"
         tu = f"{t['torch_us']:>9.0f}" if "torch_us" in t else f"{'-':>9}"
         tr = f"{t['torch_over_onnxruntime']:>10.1f}x" if "torch_us" in t else f"{'skipped':>11}"
-        lines.append(f"{name:<24} {e['onnxruntime_float32_us']:>12.0f} {i8} {sp} {tu} {tr}")
+        cl = e.get("streaming_close_us")
+        cl_text = f"{cl:>9.0f}" if cl is not None else f"{'-':>9}"
+        lines.append(f"{name:<24} {e['onnxruntime_float32_us']:>12.0f} {i8} {sp} {tu} {tr} {cl_text}")
     lines.append("")
     lines.append(
         f"{'int8 accuracy (RDA, all IMUs)':<32} {'f32 dist RMSE':>14} {'int8 dist RMSE':>15} "

@@ -148,6 +148,7 @@ class Scenario:
     trajectory: str = "horizontal"
     mode: str = "rda"
     int8: bool = False
+    streaming: bool = True  # False: the runtime runs with --no-streaming (the whole models at the close)
     start_margin_s: float = 3.0  # for the publishers to come up before the common start
     drain_idle_s: float = 1.0  # after the publishers end: no new estimate for this long = all in
 
@@ -217,6 +218,7 @@ def run_scenario(s: Scenario, workdir: Path, cpus: tuple[int, ...]) -> ScenarioR
                 "--listen",
                 endpoint,
                 *(["--int8"] if s.int8 else []),
+                *([] if s.streaming else ["--no-streaming"]),
             ],
             workdir,
             cpus,

@@ -72,6 +72,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="IMU clock lag behind the truth (GNSS) stream, for the alignment (with --replay: from the log)",
     )
     parser.add_argument("--int8", action="store_true", help="run the int8 copies of the models")
+    parser.add_argument(
+        "--no-streaming",
+        action="store_true",
+        help="always run the whole models at an epoch's close, not their streaming pairs "
+        "(which run most of the inference one sample ahead)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no line per epoch (e.g. a fleet's runtime)")
     parser.add_argument(
         "--record",
@@ -105,6 +111,7 @@ def run_main(args: argparse.Namespace) -> int:
         heading=args.heading,
         imu_to_truth_offset_s=args.imu_to_truth_offset_s,
         precision="int8" if args.int8 else "float32",
+        streaming=not args.no_streaming,
         zenoh=zenoh_settings(args),
         record=args.record,
         replay=args.replay,

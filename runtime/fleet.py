@@ -31,7 +31,7 @@ from runtime.contract import (
 from runtime.errors import QuadnetError
 from runtime.models import ModelSet
 from runtime.settings import TrackerSettings
-from runtime.tracker import Counters, PendingEpoch, Tracker
+from runtime.tracker import Counters, LookAhead, PendingEpoch, Tracker
 from runtime.transport import KeyPut
 
 ANY_DRONE = "*"
@@ -88,6 +88,7 @@ class Fleet:
         self.settings = settings
         self.pattern = check_drone(drone)
         self.sink = sink
+        self.look_ahead = LookAhead()  # every tracker's; the worker switches it (runtime.tracker.LookAhead)
         self.on_input = on_input
         self.drones: dict[str, Drone] = {}
         self.routes: dict[str, Route] = {wake_key(drone): (Kind.WAKE, None, None)}
@@ -97,7 +98,9 @@ class Fleet:
     def drone(self, drone_id: str) -> Drone:
         d = self.drones.get(drone_id)
         if d is None:
-            tracker = Tracker(replace(self.settings, drone_id=drone_id), self.models, sink=self.sink)
+            tracker = Tracker(
+                replace(self.settings, drone_id=drone_id), self.models, self.sink, self.look_ahead
+            )
             publisher = KeyPut(
                 self.session, key(drone_id, POSITION_TOPIC), PositionEstimate, express=True, remote_only=True
             )

@@ -5,13 +5,17 @@ which task for which trajectory and precision, the sample rate, window and chann
 directory is checked before anything subscribes: every listed file exists and matches its sha256, no ONNX
 file is left unlisted, and the chosen models' graphs have the declared input/output names and shapes.
 Any mismatch is one ``QuadnetError`` line naming the file and what to do.
+
+A float32 entry may carry a ``streaming`` pair (``trainer.streaming``): a prefix graph that runs on the
+first T-1 columns of a window before the epoch closes, and a close graph that finishes it from the last
+column. The runtime uses the pair where the tracker built the window ahead, the whole graph elsewhere.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -54,43 +58,75 @@ class ModelEntry:
     output_name: str
     sha256: str
     data: bytes  # the file's bytes, already checked against sha256 (the session is built from them)
+    streaming: StreamingEntry | None = None
+
+
+@dataclass(frozen=True)
+class StreamingEntry:
+    prefix: tuple[Path, bytes]  # each file checked against its sha256
+    close: tuple[Path, bytes]
+    states: int
+
+
+def _session(path: Path, data: bytes, threads: int) -> Any:
+    import onnxruntime as ort
+    from onnxruntime.capi import onnxruntime_pybind11_state as ort_errors
+
+    opts = ort.SessionOptions()
+    # One small window a second: a single intra-op thread beats a pool on 2 cores (no wake-up cost)
+    # and leaves the other core to Zenoh and the decoder.
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    try:
+        return ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
+    except (
+        RuntimeError,
+        ort_errors.Fail,
+        ort_errors.InvalidGraph,
+        ort_errors.InvalidProtobuf,
+        ort_errors.InvalidArgument,
+        ort_errors.NoModel,
+        ort_errors.NotImplemented,
+        ort_errors.RuntimeException,
+    ) as exc:
+        raise QuadnetError(f"{path}: onnxruntime cannot load it ({type(exc).__name__}); {_FIX}") from exc
+
+
+class StreamingModel:
+    """The prefix/close pair of one model: ``prefix`` [N, C, T-1] -> states, ``close`` ([N, C, 1], states)
+    -> [N] metres, equal to the whole graph on the whole window."""
+
+    def __init__(self, entry: ModelEntry, streaming: StreamingEntry, threads: int) -> None:
+        self.prefix_session = _session(*streaming.prefix, threads)
+        self.close_session = _session(*streaming.close, threads)
+        _check_streaming(entry, streaming, self.prefix_session, self.close_session)
+        self._head = self.prefix_session.get_inputs()[0].name
+        inputs = [i.name for i in self.close_session.get_inputs()]
+        self._last, self._states = inputs[0], inputs[1:]
+
+    def prefix(self, x_head: np.ndarray) -> list[np.ndarray]:
+        return self.prefix_session.run(None, {self._head: x_head})
+
+    def close(self, last: np.ndarray, states: Sequence[np.ndarray]) -> np.ndarray:
+        feed = dict(zip(self._states, states, strict=True))
+        feed[self._last] = last
+        return self.close_session.run(None, feed)[0].reshape(-1)
 
 
 class OnnxModel:
-    """One model: float32 [N, C, T] windows -> float32 [N] metres."""
+    """One model: float32 [N, C, T] windows -> float32 [N] metres (and its streaming pair, if any)."""
 
-    def __init__(self, entry: ModelEntry, threads: int) -> None:
-        import onnxruntime as ort
-        from onnxruntime.capi import onnxruntime_pybind11_state as ort_errors
-
+    def __init__(self, entry: ModelEntry, threads: int, streaming: bool = True) -> None:
         self.entry = entry
-        opts = ort.SessionOptions()
-        # One small window a second: a single intra-op thread beats a pool on 2 cores (no wake-up cost)
-        # and leaves the other core to Zenoh and the decoder.
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        try:
-            self.session = ort.InferenceSession(
-                entry.data, sess_options=opts, providers=["CPUExecutionProvider"]
-            )
-        except (
-            RuntimeError,
-            ort_errors.Fail,
-            ort_errors.InvalidGraph,
-            ort_errors.InvalidProtobuf,
-            ort_errors.InvalidArgument,
-            ort_errors.NoModel,
-            ort_errors.NotImplemented,
-            ort_errors.RuntimeException,
-        ) as exc:
-            raise QuadnetError(
-                f"{entry.path}: onnxruntime cannot load it ({type(exc).__name__}); {_FIX}"
-            ) from exc
+        self.session = _session(entry.path, entry.data, threads)
         _check_graph(entry, self.session)
         self._input = entry.input_name
+        self.stream = (
+            StreamingModel(entry, entry.streaming, threads) if streaming and entry.streaming else None
+        )
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         return self.session.run(None, {self._input: x})[0].reshape(-1)
@@ -109,6 +145,8 @@ class ModelSet:
     distance: Predictor
     height: Predictor | None
     names: tuple[str, ...]
+    # The streaming pairs of distance and height; None unless every chosen model has one.
+    streams: tuple[StreamingModel, StreamingModel | None] | None = None
 
 
 def _fail(message: str) -> QuadnetError:
@@ -136,6 +174,7 @@ def read_manifest(models_dir: str | Path) -> list[ModelEntry]:
         raise _fail(f'{manifest_path} has no "models" list; {_FIX}')
     entries = [_entry(root, manifest_path, i, item) for i, item in enumerate(items)]
     listed = {e.path.name for e in entries}
+    listed |= {p.name for e in entries if e.streaming for p in (e.streaming.prefix[0], e.streaming.close[0])}
     extra = sorted(p.name for p in root.glob("*.onnx") if p.name not in listed)
     if extra:
         raise _fail(
@@ -193,6 +232,7 @@ def _entry(root: Path, manifest_path: Path, index: int, item: Any) -> ModelEntry
         )
     if len(out_shape) != 1 or out_dtype != "float32":
         raise _fail(f"{where}: output shape {out_shape} {out_dtype} is not [N] float32; {_FIX}")
+    streaming = _streaming_entry(root, where, item.get("streaming"))
     return ModelEntry(
         name=str(item["name"]),
         path=path,
@@ -206,6 +246,42 @@ def _entry(root: Path, manifest_path: Path, index: int, item: Any) -> ModelEntry
         output_name=out_name,
         sha256=str(item["sha256"]),
         data=data,
+        streaming=streaming,
+    )
+
+
+def _checked_file(root: Path, where: str, item: Any) -> tuple[Path, bytes]:
+    try:
+        file_name, sha = str(item["file"]), str(item["sha256"]).lower()
+    except (KeyError, TypeError) as exc:
+        raise _fail(f"{where}: a file entry lacks file/sha256; {_FIX}") from exc
+    path = root / file_name
+    if Path(file_name).name != file_name:
+        raise _fail(f"{where}: file {file_name!r} must be a plain file name inside {root}")
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError as exc:
+        raise _fail(f"{where}: {path} is missing; {_FIX}") from exc
+    except OSError as exc:
+        raise _fail(f"{where}: cannot read {path} ({exc.strerror})") from exc
+    if _sha256(data) != sha:
+        raise _fail(f"{path}: sha256 does not match {MANIFEST} (file changed or corrupt); {_FIX}")
+    return path, data
+
+
+def _streaming_entry(root: Path, where: str, item: Any) -> StreamingEntry | None:
+    if item is None:
+        return None
+    if not isinstance(item, dict) or not {"prefix", "close", "states"} <= item.keys():
+        raise _fail(f"{where}: streaming must hold prefix, close and states; {_FIX}")
+    try:
+        states = int(item["states"])
+    except (TypeError, ValueError) as exc:
+        raise _fail(f"{where}: streaming states is not a number; {_FIX}") from exc
+    return StreamingEntry(
+        prefix=_checked_file(root, f"{where} (streaming prefix)", item["prefix"]),
+        close=_checked_file(root, f"{where} (streaming close)", item["close"]),
+        states=states,
     )
 
 
@@ -244,8 +320,32 @@ def _check_graph(entry: ModelEntry, session: Any) -> None:
         raise _fail(f"{entry.path}: graph output shape {out_shape} is not [N]; {_FIX}")
 
 
+def _check_streaming(entry: ModelEntry, streaming: StreamingEntry, prefix: Any, close: Any) -> None:
+    """The pair's graphs fit each other and the whole model's window (one line naming the file if not)."""
+    c, t = len(CHANNELS), entry.window
+    p_in, p_out = prefix.get_inputs(), prefix.get_outputs()
+    c_in, c_out = close.get_inputs(), close.get_outputs()
+    path_p, path_c = streaming.prefix[0], streaming.close[0]
+    if len(p_in) != 1 or list(p_in[0].shape)[1:] != [c, t - 1] or len(p_out) != streaming.states:
+        raise _fail(
+            f"{path_p}: not a prefix graph for [N, {c}, {t}] windows with {streaming.states} states; {_FIX}"
+        )
+    if (
+        len(c_in) != streaming.states + 1
+        or list(c_in[0].shape)[1:] != [c, 1]
+        or [i.name for i in c_in[1:]] != [o.name for o in p_out]
+        or len(c_out) != 1
+        or len(c_out[0].shape) != 1
+    ):
+        raise _fail(f"{path_c}: not the close graph of {path_p.name} (inputs/outputs differ); {_FIX}")
+
+
 def load_models(
-    models_dir: str | Path, trajectory: str, precision: str = "float32", threads: int = 1
+    models_dir: str | Path,
+    trajectory: str,
+    precision: str = "float32",
+    threads: int = 1,
+    streaming: bool = True,
 ) -> ModelSet:
     """The distance model (required) and height model (optional for horizontal, required for vertical) of
     ``trajectory`` at ``precision``, with the window spec from the manifest."""
@@ -280,7 +380,11 @@ def load_models(
     if len(specs) != 1:
         raise _fail(f"{Path(models_dir) / MANIFEST}: the {trajectory} models disagree on rate/window {specs}")
     rate, window = specs.pop()
-    models = {task: OnnxModel(entry, threads) for task, entry in chosen.items()}
+    models = {task: OnnxModel(entry, threads, streaming) for task, entry in chosen.items()}
+    d_stream, h_stream = models["distance"].stream, models["height"].stream if "height" in models else None
+    streams = None
+    if d_stream is not None and ("height" not in models or h_stream is not None):
+        streams = (d_stream, h_stream)
     return ModelSet(
         trajectory=trajectory,
         precision=precision,
@@ -288,4 +392,5 @@ def load_models(
         distance=models["distance"],
         height=models.get("height"),
         names=tuple(e.name for e in chosen.values()),
+        streams=streams,
     )

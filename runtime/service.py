@@ -99,6 +99,8 @@ class Worker(threading.Thread):
         self.tag_lines = fleet.pattern == ANY_DRONE
         self.max_batch = settings.max_batch_messages
         self.batch_budget_s = settings.batch_budget_s
+        self.look_ahead_max = settings.look_ahead_max_batch_messages
+        self.behind_batches = 0  # batches after which the look-ahead was off (diagnostics)
         self.processed = 0
         self.inputs = 0  # imu/K, truth and other input messages handled (what the replays published)
         self.unprocessed = 0  # taken from the FIFO after the shutdown deadline, not handled
@@ -126,6 +128,7 @@ class Worker(threading.Thread):
         max_batch, budget_s = self.max_batch, self.batch_budget_s
         imu_kind, truth_kind, other_kind, wake_kind = Kind.IMU, Kind.TRUTH, Kind.OTHER, Kind.WAKE
         token = self.inbound.token
+        look_ahead = self.fleet.look_ahead
         while True:
             try:
                 sample = recv()
@@ -164,6 +167,11 @@ class Worker(threading.Thread):
                 sample = try_recv()
             self.processed += n
             self.inputs += inputs
+            ahead = n <= self.look_ahead_max
+            if look_ahead.enabled != ahead:
+                look_ahead.enabled = ahead
+            if not ahead:
+                self.behind_batches += 1
             if sink:
                 self._emit(complete(sink))
                 sink.clear()
@@ -227,6 +235,7 @@ class ServiceOptions:
     heading: str = DEFAULTS.tracker.heading
     imu_to_truth_offset_s: float = DEFAULTS.tracker.imu_to_truth_offset_s
     precision: str = DEFAULTS.precision
+    streaming: bool = True  # the models' streaming pairs where the manifest has them (runtime.models)
     zenoh: ZenohSettings = DEFAULTS.zenoh
     record: Path | None = None
     replay: Path | None = None
@@ -252,7 +261,9 @@ def run_service(opts: ServiceOptions, out: TextIO = sys.stdout, err: TextIO = sy
     meta = read_flight_meta(opts.replay) if opts.replay else {}
     trajectory = trajectory_of(meta) if opts.replay else opts.trajectory
     # Models first: a bad models directory fails before any Zenoh session or subscription exists.
-    models = load_models(opts.models_dir, trajectory, opts.precision, opts.service.onnx_threads)
+    models = load_models(
+        opts.models_dir, trajectory, opts.precision, opts.service.onnx_threads, opts.streaming
+    )
     # With '*' every drone's tracker gets these settings with its own id (set when it first shows up).
     base_id = DEFAULTS.tracker.drone_id if fleet_mode else opts.drone_id
     if opts.replay:
@@ -290,7 +301,12 @@ def run_service(opts: ServiceOptions, out: TextIO = sys.stdout, err: TextIO = sy
             print(format_summary(summary), file=out, flush=True)
         else:
             print("summary: no estimate (no epoch was covered by any IMU)", file=out, flush=True)
-    totals = {**counters.as_dict(), "drones": len(worker.fleet.drones), "received": worker.inputs}
+    totals = {
+        **counters.as_dict(),
+        "drones": len(worker.fleet.drones),
+        "received": worker.inputs,
+        "behind_batches": worker.behind_batches,
+    }
     print("runtime: " + " ".join(f"{k}={v}" for k, v in totals.items()), file=err, flush=True)
     return 0
 
@@ -325,6 +341,7 @@ def _serve(
                     "heading": opts.heading,
                     "models": list(models.names),
                     "precision": opts.precision,
+                    "streaming": models.streams is not None,
                     "drone_id": drone,
                     "replay": str(opts.replay or ""),
                 },

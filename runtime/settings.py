@@ -139,6 +139,9 @@ class ServiceSettings:
     max_batch_messages: int = 1024
     # ... and at most this long after the first of them closed (what batching may add to a latency).
     batch_budget_s: float = 0.002
+    # A batch longer than this means the worker is behind: it stops building windows ahead of their close
+    # (runtime.tracker.LookAhead) until a batch is this short again.
+    look_ahead_max_batch_messages: int = 8
     # onnxruntime intra-op threads: 1 is fastest for one small window a second and leaves a core free.
     onnx_threads: int = 1
     # After SIGINT/SIGTERM: stop within this long, whatever is left in the queue.
@@ -147,8 +150,13 @@ class ServiceSettings:
     drain_idle_s: float = 2.0
 
     def __post_init__(self) -> None:
-        if self.queue_capacity_messages < 16 or self.onnx_threads < 1 or self.max_batch_messages < 1:
-            raise QuadnetError("queue capacity must be >= 16, onnx threads and batch size >= 1")
+        if (
+            self.queue_capacity_messages < 16
+            or self.onnx_threads < 1
+            or self.max_batch_messages < 1
+            or self.look_ahead_max_batch_messages < 1
+        ):
+            raise QuadnetError("queue capacity must be >= 16, onnx threads and batch sizes >= 1")
         if not 0 <= self.batch_budget_s <= 1:
             raise QuadnetError(f"batch_budget_s must be within 0..1 s, got {self.batch_budget_s}")
         if self.shutdown_budget_s <= 0 or self.drain_idle_s <= 0:

@@ -65,6 +65,7 @@ class Counters:
     epochs: int = 0  # closed epochs, with or without an estimate
     estimates: int = 0
     epochs_without_imu: int = 0  # closed with no IMU covering the window: no estimate
+    streamed_epochs: int = 0  # epochs finished by the models' close graphs (most of the inference ahead)
     imus_left_out: int = 0  # (epoch, IMU) pairs where a known IMU did not contribute
 
     def dropped(self) -> dict[str, int]:
@@ -113,9 +114,38 @@ class PendingEpoch:
     sensor_yaws: dict[int, np.ndarray] | None  # AHRS mode: the sensors' own yaws (their reference heading)
     problems: list[str]
     degraded: bool
+    # The prefix graphs' states of this epoch's input, per model (distance, height): the close graphs
+    # finish it from the last column. None: the whole graphs run on ``x``.
+    states: tuple[list[np.ndarray], list[np.ndarray] | None] | None = None
+
+
+@dataclass
+class _Stream:
+    """The prefix graphs' outputs for the current epoch, and the IMU prefixes they were run on."""
+
+    epoch: int
+    ids: tuple[int, ...]
+    prefixes: dict[int, WindowPrefix]
+    states: tuple[list[np.ndarray], list[np.ndarray] | None]
 
 
 _NONE: tuple[Estimate, ...] = ()
+
+
+class LookAhead:
+    """Whether trackers build the next window's prefix ahead of its close (``runtime.prefix``).
+
+    The prefix takes the close's work off the latency path but adds work in total (about 0.3 ms per IMU
+    and epoch); a worker that falls behind turns it off for every tracker it serves (one shared switch)
+    and back on once it has caught up, so that a big fleet pays nothing for it."""
+
+    __slots__ = ("enabled",)
+
+    def __init__(self, enabled: bool = True) -> None:
+        self.enabled = enabled
+
+
+ALWAYS = LookAhead()
 
 
 class _Imu:
@@ -160,9 +190,14 @@ class _Imu:
 
 class Tracker:
     def __init__(
-        self, settings: TrackerSettings, models: ModelSet, sink: list[PendingEpoch] | None = None
+        self,
+        settings: TrackerSettings,
+        models: ModelSet,
+        sink: list[PendingEpoch] | None = None,
+        look_ahead: LookAhead = ALWAYS,
     ) -> None:
         self.settings = settings
+        self.look_ahead = look_ahead
         self.models = models
         self.spec = models.spec
         self.counters = Counters()
@@ -179,6 +214,7 @@ class Tracker:
         self._sensor_heading = SensorHeading()
         self._ahrs = AhrsHeading(self.spec.sample_rate_hz) if settings.heading == "ahrs" else None
         self._ahrs_done_s: dict[int, float] = {}
+        self._stream: _Stream | None = None
         self._dr = DeadReckoning(
             settings.truth_alignment_s, settings.imu_to_truth_offset_s, self.spec.window_s
         )
@@ -245,7 +281,11 @@ class Tracker:
         t_s = (t_us - self._origin_us) / 1e6
         imu.last_t_s = t_s
         imu.silent = False
-        if self._prefix_s <= t_s < self._last_grid_s and imu.prefix_epoch != self._epoch:
+        if (
+            self._prefix_s <= t_s < self._last_grid_s
+            and imu.prefix_epoch != self._epoch
+            and self.look_ahead.enabled
+        ):
             self._build_prefix(imu)
         if t_s > self._leader_t_s:
             self._leader_t_s = t_s
@@ -289,6 +329,29 @@ class Tracker:
         imu.prefix = None
         if self._ahrs is None and self._origin_us is not None:
             imu.prefix = build_prefix(imu.commit(), self._epoch, self._origin_us, self._grid, self.spec)
+            if imu.prefix is not None and self.models.streams is not None:
+                self._run_prefix_graphs()
+
+    def _run_prefix_graphs(self) -> None:
+        """Once every IMU still delivering has its prefix, the prefix graphs on the epoch's input so far
+        (the same RDA average / ARA rows as at the close, less the last column)."""
+        k = self._epoch
+        prefixes: dict[int, WindowPrefix] = {}
+        for imu_id in sorted(self._imus):
+            imu = self._imus[imu_id]
+            if imu.silent:
+                continue
+            pre = imu.prefix
+            if imu.prefix_epoch != k or pre is None or pre.window is None:
+                return
+            prefixes[imu_id] = pre
+        if not prefixes:
+            return
+        ordered = [p.window for p in prefixes.values()]
+        x_head = to_model_input([average_windows(ordered)] if self.settings.mode == "rda" else ordered)  # type: ignore[arg-type]
+        d_stream, h_stream = self.models.streams  # type: ignore[misc]
+        states = (d_stream.prefix(x_head), None if h_stream is None else h_stream.prefix(x_head))
+        self._stream = _Stream(k, tuple(prefixes), prefixes, states)
 
     def _place_pending_truth(self) -> None:
         pending, self._pending_truth = self._pending_truth, []
@@ -331,6 +394,7 @@ class Tracker:
         window_end_ns = 0
         silent: list[int] = []
         gaps: list[int] = []
+        from_prefix: dict[int, WindowPrefix] = {}
         for imu_id in sorted(self._imus):
             imu = self._imus[imu_id]
             ahrs_yaw = None
@@ -346,6 +410,8 @@ class Tracker:
                 got = complete_window(
                     pre, imu.staged_t, imu.staged_stamp, imu.staged_values, origin, grid, self.spec
                 )
+                if got is not None:
+                    from_prefix[imu_id] = pre
             if got is None:
                 span = imu.commit().span(origin, start_s, last_s)
                 window = None if span is None else imu_window(span.t_s, span.values, start_s, self.spec)
@@ -373,6 +439,16 @@ class Tracker:
             ordered = [windows[i] for i in ids]
             # RDA: the model on the per-axis mean window. ARA: one row per IMU, the outputs averaged.
             x = to_model_input([average_windows(ordered)] if self.settings.mode == "rda" else ordered)
+        stream, self._stream = self._stream, None
+        states = None
+        if (
+            stream is not None
+            and stream.epoch == k
+            and stream.ids == ids
+            and all(from_prefix.get(i) is stream.prefixes[i] for i in ids)
+        ):
+            states = stream.states
+            self.counters.streamed_epochs += 1
         return PendingEpoch(
             tracker=self,
             epoch=k,
@@ -384,6 +460,7 @@ class Tracker:
             sensor_yaws=self._sensor_yaws(ids, origin, start_s, last_s) if ids and self._ahrs else None,
             problems=problems,
             degraded=len(ids) < len(self._imus),
+            states=states,
         )
 
     def finish(self, p: PendingEpoch, distance_m: float, height_m: float) -> Estimate:
@@ -462,18 +539,17 @@ class Tracker:
 
 def complete(pending: Sequence[PendingEpoch]) -> list[Estimate]:
     """The estimates of closed epochs (of one or many trackers, each one's in epoch order): one model
-    call per model for all of them (trackers sharing a ``ModelSet``), then each tracker's ``finish``."""
+    call per model for all of them (trackers sharing a ``ModelSet``; the close graphs for the epochs
+    whose prefix graphs ran ahead, the whole graphs for the others), then each tracker's ``finish``."""
     outputs: dict[int, tuple[float, float]] = {}
-    groups: dict[int, list[int]] = {}
+    groups: dict[tuple[int, bool], list[int]] = {}
     for i, p in enumerate(pending):
         if p.x is not None:
-            groups.setdefault(id(p.tracker.models), []).append(i)
-    for members in groups.values():
+            groups.setdefault((id(p.tracker.models), p.states is not None), []).append(i)
+    for (_, streamed), members in groups.items():
         models = pending[members[0]].tracker.models
-        xs = [pending[i].x for i in members]
-        x = xs[0] if len(xs) == 1 else np.concatenate(xs)  # type: ignore[arg-type]
-        distance = np.asarray(models.distance(x), np.float64)
-        height = None if models.height is None else np.asarray(models.height(x), np.float64)
+        group = [pending[i] for i in members]
+        distance, height = _run_streamed(models, group) if streamed else _run_whole(models, group)
         row = 0
         for i in members:
             n = len(pending[i].x)  # type: ignore[arg-type]
@@ -482,3 +558,28 @@ def complete(pending: Sequence[PendingEpoch]) -> list[Estimate]:
             outputs[i] = (d, h)
             row += n
     return [p.tracker.finish(p, *outputs.get(i, (0.0, 0.0))) for i, p in enumerate(pending)]
+
+
+def _cat(arrays: list[np.ndarray]) -> np.ndarray:
+    return arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
+
+
+def _run_whole(models: ModelSet, group: list[PendingEpoch]) -> tuple[np.ndarray, np.ndarray | None]:
+    x = _cat([p.x for p in group])  # type: ignore[misc]
+    distance = np.asarray(models.distance(x), np.float64)
+    return distance, None if models.height is None else np.asarray(models.height(x), np.float64)
+
+
+def _run_streamed(models: ModelSet, group: list[PendingEpoch]) -> tuple[np.ndarray, np.ndarray | None]:
+    d_stream, h_stream = models.streams  # type: ignore[misc]
+    last = np.ascontiguousarray(_cat([p.x[:, :, -1:] for p in group]))  # type: ignore[index]
+
+    def states(task: int) -> list[np.ndarray]:
+        per_epoch = [p.states[task] for p in group]  # type: ignore[index]
+        return (
+            per_epoch[0] if len(per_epoch) == 1 else [np.concatenate(c) for c in zip(*per_epoch, strict=True)]
+        )  # type: ignore[arg-type]
+
+    distance = np.asarray(d_stream.close(last, states(0)), np.float64)
+    height = None if h_stream is None else np.asarray(h_stream.close(last, states(1)), np.float64)
+    return distance, height

@@ -1,4 +1,5 @@
-"""ONNX export of a real (tiny) trained run: checker, onnxruntime vs torch, manifest, int8, offline epochs."""
+"""ONNX export of a real (tiny) trained run: checker, onnxruntime vs torch, manifest, int8, streaming pair,
+offline epochs."""
 
 from __future__ import annotations
 
@@ -16,6 +17,8 @@ from runtime.flightlog import read_flight
 from trainer.evaluate import evaluate_flight, onnx_session, predict_epochs
 from trainer.experiments import EXPERIMENTS, Split, calibration_windows, load_run, recipe, train_experiment
 from trainer.export import RTOL, export_run, write_manifest
+from trainer.model import QuadNet, get_config
+from trainer.streaming import HEAD_INPUT, LAST_INPUT, split, state_names, tail_plan
 
 FLIGHTS = Path(__file__).resolve().parents[1] / "data" / "flights"
 TEST_LOG = FLIGHTS / "horizontal" / "path_04.mcap"
@@ -84,10 +87,12 @@ def test_manifest_schema_and_sha256(exported):
     names = {e["name"]: e for e in manifest["models"]}
     assert set(names) == {"horizontal-distance", "horizontal-distance-int8"}
     for e in manifest["models"]:
-        assert set(e) == MANIFEST_KEYS
-        path = root / "models" / e["file"]
-        assert hashlib.sha256(path.read_bytes()).hexdigest() == e["sha256"]
-        assert path.stat().st_size < 5 * 1024 * 1024
+        assert set(e) == MANIFEST_KEYS | ({"streaming"} if e["precision"] == "float32" else set())
+        files = [e] + ([e["streaming"]["prefix"], e["streaming"]["close"]] if "streaming" in e else [])
+        for f in files:
+            path = root / "models" / f["file"]
+            assert hashlib.sha256(path.read_bytes()).hexdigest() == f["sha256"]
+            assert path.stat().st_size < 5 * 1024 * 1024
         assert e["input"] == {"name": "imu", "shape": ["N", 6, 120], "dtype": "float32"}
         assert e["output"] == {"name": "delta", "shape": ["N"], "dtype": "float32", "units": "m"}
         assert e["channels"] == ["acc_x", "acc_y", "acc_z", "gyr_x", "gyr_y", "gyr_z"]
@@ -134,3 +139,44 @@ def test_predict_epochs_onnx_equals_torch_and_covers_the_flight(exported):
     np.testing.assert_allclose(rda1, ara1, atol=1e-6)
     table = evaluate_flight(log, sess, "distance")["table"]
     assert table["rda"][2]["combinations"] == 6 and table["ara"][4]["combinations"] == 1
+
+
+@pytest.mark.parametrize("config", ["tiny", "edge"])
+def test_the_last_column_reaches_only_the_planned_columns(config):
+    """The split's premise: changing a window's last column changes no conv output before each layer's
+    ``out_affected_from`` (so the prefix states never depend on it)."""
+    model = QuadNet(get_config(config)).eval()
+    convs = [m for m in model.features if isinstance(m, torch.nn.Conv1d)]
+    x = torch.randn(3, 6, 120)
+    y = x.clone()
+    y[:, :, -1] += 5.0
+    with torch.no_grad():
+        for conv, tail in zip(convs, tail_plan(model.config), strict=True):
+            x, y = torch.relu(conv(x)), torch.relu(conv(y))
+            changed = (x - y).abs().amax(dim=(0, 1)) > 0
+            assert not changed[: tail.out_affected_from].any()
+            assert changed[tail.out_affected_from :].any()
+
+
+def test_streaming_pair_equals_the_whole_model_on_real_windows(exported):
+    root, run_dir, entries = exported
+    run = load_run(run_dir)
+    x = calibration_windows(run.summary, FLIGHTS, 100)
+    streaming = entries[0]["streaming"]
+    assert streaming["states"] == len(tail_plan(run.model.config)) + 1
+    prefix = onnx_session(root / "models" / streaming["prefix"]["file"])
+    close = onnx_session(root / "models" / streaming["close"]["file"])
+    assert [i.name for i in close.get_inputs()] == [LAST_INPUT, *state_names(streaming["states"])]
+    states = prefix.run(None, {HEAD_INPUT: np.ascontiguousarray(x[:, :, :-1])})
+    last = np.ascontiguousarray(x[:, :, -1:])
+    got = close.run(None, {LAST_INPUT: last, **dict(zip(state_names(len(states)), states, strict=True))})[0]
+    whole = onnx_session(root / "models" / entries[0]["file"]).run(None, {"imu": x})[0]
+    np.testing.assert_allclose(got, whole, rtol=RTOL, atol=1e-5)
+    # The torch modules behind the graphs: the same, and the states ignore the last column.
+    prefix_t, close_t, _ = split(run.model)
+    with torch.no_grad():
+        xt = torch.from_numpy(x)
+        s1 = prefix_t(xt[:, :, :-1])
+        ref = run.model(xt).numpy()
+        np.testing.assert_allclose(close_t(xt[:, :, -1:], *s1).numpy(), ref, rtol=RTOL, atol=1e-5)
+    assert streaming["onnx_vs_torch_max_rel"] <= RTOL

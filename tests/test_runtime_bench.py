@@ -17,7 +17,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from _runtime_support import HORIZONTAL_04, ROOT, Proc, counters_line, need_flight, need_models
+from _runtime_support import (
+    EPOCH_TOL_M,
+    HORIZONTAL_04,
+    POSITION_TOL_M,
+    ROOT,
+    Proc,
+    counters_line,
+    need_flight,
+    need_models,
+)
 
 from runtime.contract import ImuSample, PositionEstimate, imu_id_from_topic
 from runtime.flightlog import message_counts, read_flight, read_flight_meta
@@ -275,8 +284,8 @@ def test_a_fleet_runtime_gives_every_drone_its_offline_estimates() -> None:
         got = positions.by_drone[drone]
         assert [m.epoch for m in got] == list(range(len(offline)))
         for m, e in zip(got, offline, strict=True):
-            assert m.delta_distance_m == pytest.approx(e.delta_distance_m, abs=1e-9)
-            assert (m.north_m, m.east_m) == pytest.approx((e.north_m, e.east_m), abs=1e-6)
+            assert m.delta_distance_m == pytest.approx(e.delta_distance_m, abs=EPOCH_TOL_M)
+            assert (m.north_m, m.east_m) == pytest.approx((e.north_m, e.east_m), abs=POSITION_TOL_M)
     counters = counters_line(rt)
     sent = int(replay.wait_for(r"replay: done: (\d+) messages").group(1))
     assert counters["drones"] == 3 and counters["received"] == sent

@@ -88,6 +88,32 @@ def test_missing_and_unlisted_files(models_copy: Path) -> None:
     assert "is missing" in one_line(exc)
 
 
+def test_streaming_pair_is_checked_like_the_model(models_copy: Path) -> None:
+    data = manifest(models_copy)
+    entry = next(e for e in data["models"] if "streaming" in e and e["trajectory"] == "horizontal")
+    assert load_models(models_copy, "horizontal").streams is not None
+    assert load_models(models_copy, "horizontal", streaming=False).streams is None
+    close = models_copy / entry["streaming"]["close"]["file"]
+    original = close.read_bytes()
+    close.write_bytes(original + b"\0")
+    with pytest.raises(QuadnetError) as exc:
+        load_models(models_copy, "horizontal")
+    assert "sha256" in one_line(exc) and close.name in one_line(exc)
+    close.write_bytes(original)
+    # A manifest whose state count disagrees with the graphs is refused before anything runs.
+    entry["streaming"]["states"] += 1
+    write_manifest(models_copy, data)
+    with pytest.raises(QuadnetError) as exc:
+        load_models(models_copy, "horizontal")
+    assert "prefix graph" in one_line(exc)
+    entry["streaming"]["states"] -= 1
+    del entry["streaming"]
+    write_manifest(models_copy, data)
+    with pytest.raises(QuadnetError) as exc:
+        load_models(models_copy, "horizontal")
+    assert "not listed" in one_line(exc) and close.name in one_line(exc)
+
+
 def wrong_window_onnx(path: Path, window: int) -> None:
     """A real ONNX graph whose input is [N, 6, window]: mean over the window."""
     onnx = pytest.importorskip("onnx")

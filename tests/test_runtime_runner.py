@@ -24,6 +24,24 @@ def test_run_log_equals_the_trainers_offline_evaluation(mode: str) -> None:
     assert all(e.valid and e.imus_used == (1, 2, 3, 4) for e in estimates)
 
 
+@pytest.mark.parametrize("mode", ["rda", "ara"])
+@pytest.mark.parametrize("trajectory, flight", [("horizontal", 4), ("vertical", 9)])
+def test_the_streaming_pairs_give_the_whole_models_estimates(trajectory: str, flight: int, mode: str) -> None:
+    """With the manifest's streaming pairs every epoch of a real flight is finished by the close graphs
+    (most of the inference ran one sample ahead), and the estimates are the whole models'."""
+    log = need_flight(FLIGHTS / trajectory / f"path_{flight:02d}.mcap")
+    streamed_models = load_models(need_models(), trajectory)
+    if streamed_models.streams is None:
+        pytest.skip("the models directory has no streaming pairs")
+    streamed = run_log_detailed(log, streamed_models, mode)
+    whole = run_log_detailed(log, load_models(need_models(), trajectory, streaming=False), mode)
+    assert streamed.counters.streamed_epochs == streamed.counters.epochs == len(whole.estimates)
+    assert whole.counters.streamed_epochs == 0
+    for a, b in zip(streamed.estimates, whole.estimates, strict=True):
+        assert abs(a.delta_distance_m - b.delta_distance_m) < 1e-5
+        assert abs(a.delta_height_m - b.delta_height_m) < 1e-5
+
+
 def test_vertical_flight_has_height_and_down() -> None:
     log = need_flight(FLIGHTS / "vertical" / "path_09.mcap")
     result = run_log_detailed(log, need_models(), "rda", heading="ahrs")

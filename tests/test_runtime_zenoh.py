@@ -16,7 +16,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from _runtime_support import HORIZONTAL_04, Proc, counters_line, manifest, need_flight, need_models
+from _runtime_support import (
+    EPOCH_TOL_M,
+    HORIZONTAL_04,
+    POSITION_TOL_M,
+    Proc,
+    counters_line,
+    manifest,
+    need_flight,
+    need_models,
+)
 
 from runtime.codec import from_message
 from runtime.contract import GroundTruth, ImuSample, PositionEstimate, Vector3, imu_id_from_topic, key
@@ -147,7 +156,9 @@ def check_against_offline(run: Pipeline, mode: str) -> None:
     # The positions too: the same tracker code, the same samples in the same order.
     ref = offline(mode)
     for m, e in zip(got, ref, strict=True):
-        assert (m.north_m, m.east_m, m.down_m) == pytest.approx((e.north_m, e.east_m, e.down_m), abs=1e-6)
+        assert (m.north_m, m.east_m, m.down_m) == pytest.approx(
+            (e.north_m, e.east_m, e.down_m), abs=POSITION_TOL_M
+        )
         assert tuple(m.imus_used) == e.imus_used == (1, 2, 3, 4) and not m.degraded
         assert (
             m.mode == mode
@@ -204,10 +215,11 @@ def test_a_recorded_run_replayed_gives_the_same_estimates(rda_run: Pipeline, tmp
     assert len(second) == len(first)
     for a, b in zip(first, second, strict=True):
         assert a.epoch == b.epoch and a.imus_used == b.imus_used
-        assert a.delta_distance_m == b.delta_distance_m
-        assert (a.north_m, a.east_m, a.down_m, a.heading_deg) == pytest.approx(
-            (b.north_m, b.east_m, b.down_m, b.heading_deg), abs=1e-9
+        assert a.delta_distance_m == pytest.approx(b.delta_distance_m, abs=EPOCH_TOL_M)
+        assert (a.north_m, a.east_m, a.down_m) == pytest.approx(
+            (b.north_m, b.east_m, b.down_m), abs=POSITION_TOL_M
         )
+        assert a.heading_deg == pytest.approx(b.heading_deg, abs=1e-9)
 
 
 def publish_with_faults(session: zenoh.Session, cut_imu: int, cut_s: tuple[float, float]) -> dict[str, int]:

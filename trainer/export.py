@@ -4,7 +4,9 @@
 ``trainer train``): input ``imu`` float32 [N, 6, 120] raw SI units, dynamic N; output ``delta`` float32 [N]
 metres; normalization in the graph. Each file is checked (``onnx.checker``) and run through onnxruntime
 against torch on real windows of its training flights before it is listed. ``--int8`` adds a statically
-quantized copy (QDQ, per-channel weights), calibrated on training windows.
+quantized copy (QDQ, per-channel weights), calibrated on training windows. Each float32 model also gets
+its streaming pair (``trainer.streaming``: ``*_prefix.onnx`` and ``*_close.onnx``), checked the same way
+against torch and listed under the entry's ``streaming``.
 
 The torch exporter used is the TorchScript one (``dynamo=False``): the dynamo exporter of torch 2.13 needs
 onnxscript, which is not a dependency of this project.
@@ -61,6 +63,50 @@ def export_onnx(model, path: Path) -> Path:
         )
     onnx.checker.check_model(onnx.load(str(path)), full_check=True)
     return path
+
+
+def export_streaming(model, float_path: Path, x: np.ndarray) -> dict:
+    """The prefix and close graphs of ``model`` beside ``float_path``, checked on windows ``x`` against
+    torch (close(prefix(head), last) vs the whole model); the manifest's ``streaming`` object."""
+    import onnx
+    import torch
+
+    from trainer.evaluate import onnx_session
+    from trainer.streaming import HEAD_INPUT, LAST_INPUT, close_graph, split, state_names
+
+    prefix, _, n_states = split(model)
+    names = state_names(n_states)
+    stem = Path(float_path).with_suffix("")
+    prefix_path, close_path = Path(f"{stem}_prefix.onnx"), Path(f"{stem}_close.onnx")
+    dummy = torch.zeros(2, model.config.in_channels, model.config.window_samples - 1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
+        torch.onnx.export(
+            prefix,
+            (dummy,),
+            str(prefix_path),
+            input_names=[HEAD_INPUT],
+            output_names=names,
+            dynamic_axes={HEAD_INPUT: {0: "N"}, **{name: {0: "N"} for name in names}},
+            opset_version=OPSET,
+            dynamo=False,
+        )
+    onnx.checker.check_model(onnx.load(str(prefix_path)), full_check=True)
+    onnx.save(close_graph(prefix.fused, OPSET, OUTPUT_NAME), str(close_path))
+    with torch.no_grad():
+        ref = model.eval()(torch.from_numpy(x)).numpy()
+    states = onnx_session(prefix_path).run(None, {HEAD_INPUT: np.ascontiguousarray(x[:, :, :-1])})
+    feed = {LAST_INPUT: np.ascontiguousarray(x[:, :, -1:]), **dict(zip(names, states, strict=True))}
+    got = onnx_session(close_path).run(None, feed)[0]
+    rel = float(np.max(np.abs(got - ref) / np.maximum(np.abs(ref), ATOL_M / RTOL)))
+    if got.shape != ref.shape or rel > RTOL:
+        raise QuadnetError(f"{close_path}: the streaming pair differs from torch by {rel:.2e} relative")
+    return {
+        "prefix": {"file": prefix_path.name, "sha256": sha256_of(prefix_path), "input": HEAD_INPUT},
+        "close": {"file": close_path.name, "sha256": sha256_of(close_path), "input": LAST_INPUT},
+        "states": n_states,
+        "onnx_vs_torch_max_rel": rel,
+    }
 
 
 def onnx_vs_torch(model, onnx_path: Path, x: np.ndarray) -> float:
@@ -213,19 +259,19 @@ def export_run(
     calib = calibration_windows(s, flights_dir, calib_windows)
     agreement = onnx_vs_torch(run.model, onnx_path, calib)
     metrics = {**test_metrics(s), "onnx_vs_torch_max_rel": agreement}
-    entries = [
-        manifest_entry(
-            name,
-            onnx_path,
-            task,
-            trajectory,
-            "float32",
-            split_summary(s),
-            metrics,
-            command,
-            s["settings"]["config"],
-        )
-    ]
+    entry = manifest_entry(
+        name,
+        onnx_path,
+        task,
+        trajectory,
+        "float32",
+        split_summary(s),
+        metrics,
+        command,
+        s["settings"]["config"],
+    )
+    entry["streaming"] = export_streaming(run.model, onnx_path, calib)
+    entries = [entry]
     if int8:
         q_name = model_name(trajectory, task, "int8")
         q_path = quantize_int8(onnx_path, Path(models_dir) / f"{q_name.replace('-', '_')}.onnx", calib)
