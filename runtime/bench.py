@@ -599,6 +599,14 @@ def format_table(report: dict) -> str:
         "--no-streaming, the whole models at each close)"
     )
     lines.append("")
+    lines.append("where one drone's latency goes at real time (p50 of each stage, ms):")
+    for r in runs[:2]:
+        st = r.get("stages_ms") or {}
+        if st:
+            hop = r["latency_ms"]["p50"] - sum(st.values())
+            parts = ", ".join(f"{k} {v:.2f}" for k, v in st.items())
+            lines.append(f"  {r['name']:<15} {parts}, subscriber hop (the rest) {hop:.2f}")
+    lines.append("")
     lines.append(
         f"{'model (batch 1)':<24} {'onnx f32 us':>12} {'onnx int8 us':>13} {'int8 x':>7} {'torch us':>9} "
         f"{'torch/onnx':>11} {'close us':>9}"

@@ -178,6 +178,8 @@ class ScenarioResult:
     publishers_max_late_s: float
     other_load_cores: float  # CPU the machine spent outside this scenario's processes, in cores
     runtime_counters: dict[str, int] = field(default_factory=dict)
+    # p50 of each stage inside the runtime (runtime.service.STAGES), ms; the subscriber's hop is the rest.
+    stages_ms: dict[str, float] = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -288,6 +290,13 @@ def run_scenario(s: Scenario, workdir: Path, cpus: tuple[int, ...]) -> ScenarioR
             raise QuadnetError(f"bench: {runtime.name} failed:\n" + "\n".join(runtime.lines()[-5:]))
         counters_line = runtime.wait_line(r"^runtime: imu_samples=", 5).string
         counters = {k: int(v) for k, v in re.findall(r"(\w+)=(\d+)", counters_line)}
+        stages = {
+            k: float(v)
+            for line in runtime.lines()
+            if line.startswith("runtime: latency stages")
+            for k, v in re.findall(r"(\w+)=([\d.]+)", line)
+            if k != "batches"
+        }
         unprocessed = sum(
             int(m.group(1)) for line in runtime.lines() if (m := re.search(r"(\d+) queued message", line))
         )
@@ -327,6 +336,7 @@ def run_scenario(s: Scenario, workdir: Path, cpus: tuple[int, ...]) -> ScenarioR
         publishers_max_late_s=late,
         other_load_cores=max(0.0, external / wall),
         runtime_counters=counters,
+        stages_ms=stages,
     )
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import collections
 import signal
+import statistics
 import sys
 import threading
 import time
@@ -36,10 +37,14 @@ from runtime.recorder import Recorder
 from runtime.replay import ReplayStats, replay_log
 from runtime.runner import settings_for_log, trajectory_of
 from runtime.settings import DEFAULTS, ReplaySettings, ServiceSettings, TrackerSettings, ZenohSettings
-from runtime.tracker import Estimate, complete
+from runtime.tracker import Estimate, complete, finish_all, infer
 from runtime.transport import LOOPBACK, Inbound, SessionPlan, open_session, plan_session
 
 FLUSH = "flush"
+# An epoch's latency, stage by stage: last sample's publish -> its window closed (Zenoh in, decoding the
+# batch up to it, the windows) -> the rest of the batch -> models -> heading and dead reckoning -> encoded
+# and handed to Zenoh. The subscriber's hop comes after.
+STAGES = ("close", "batch", "models", "heading_position", "publish")
 STOP = "stop"
 
 
@@ -106,6 +111,8 @@ class Worker(threading.Thread):
         self.unprocessed = 0  # taken from the FIFO after the shutdown deadline, not handled
         self.estimates: list[Estimate] = []
         self.latency_ms: collections.deque[float] = collections.deque(maxlen=100_000)
+        # Where an epoch's latency goes (diagnostics, ms): one row per batch that closed epochs.
+        self.stages_ms: collections.deque[tuple[float, ...]] = collections.deque(maxlen=100_000)
         self.flushed = threading.Event()
         self.loop_done = threading.Event()
         self.deadline: float | None = None  # monotonic time after which the worker stops, queue or not
@@ -136,6 +143,7 @@ class Worker(threading.Thread):
                 return
             n = inputs = 0
             first_closed = 0.0
+            closed_wall_ns = 0
             stop = False
             while sample is not None:  # one batch: what is queued, within max_batch and the budget
                 key_expr = str(sample.key_expr)
@@ -162,6 +170,7 @@ class Worker(threading.Thread):
                     now = time.perf_counter()
                     if not first_closed:
                         first_closed = now
+                        closed_wall_ns = time.time_ns()
                     elif now - first_closed > budget_s:
                         break
                 sample = try_recv()
@@ -173,10 +182,40 @@ class Worker(threading.Thread):
             if not ahead:
                 self.behind_batches += 1
             if sink:
-                self._emit(complete(sink))
+                self._models_and_emit(sink, first_closed, closed_wall_ns)
                 sink.clear()
             if stop or (self.deadline is not None and time.monotonic() > self.deadline):
                 return
+
+    def _models_and_emit(self, sink: list, first_closed: float, closed_wall_ns: int) -> None:
+        t0 = time.perf_counter()
+        outputs = infer(sink)
+        t1 = time.perf_counter()
+        estimates = finish_all(sink, outputs)
+        t2 = time.perf_counter()
+        self._emit(estimates)
+        t3 = time.perf_counter()
+        end_ns = max((e.window_end_ns for e in estimates if e.valid), default=0)
+        if end_ns and first_closed:
+            self.stages_ms.append(
+                (
+                    (closed_wall_ns - end_ns) / 1e6,
+                    (t0 - first_closed) * 1e3,
+                    (t1 - t0) * 1e3,
+                    (t2 - t1) * 1e3,
+                    (t3 - t2) * 1e3,
+                )
+            )
+
+    def stages_line(self) -> str | None:
+        """The p50 of each stage, ms: what the latency of the epochs is made of, up to the publish."""
+        if not self.stages_ms:
+            return None
+        columns = list(zip(*self.stages_ms, strict=True))
+        parts = " ".join(
+            f"{name}={statistics.median(c):.3f}" for name, c in zip(STAGES, columns, strict=True)
+        )
+        return f"runtime: latency stages p50 ms: {parts} batches={len(self.stages_ms)}"
 
     def _commands(self) -> bool:
         """Run the commands queued before this wake-up; True on STOP."""
@@ -308,6 +347,9 @@ def run_service(opts: ServiceOptions, out: TextIO = sys.stdout, err: TextIO = sy
         "behind_batches": worker.behind_batches,
     }
     print("runtime: " + " ".join(f"{k}={v}" for k, v in totals.items()), file=err, flush=True)
+    stages = worker.stages_line()
+    if stages:
+        print(stages, file=err, flush=True)
     return 0
 
 

@@ -538,9 +538,15 @@ class Tracker:
 
 
 def complete(pending: Sequence[PendingEpoch]) -> list[Estimate]:
-    """The estimates of closed epochs (of one or many trackers, each one's in epoch order): one model
-    call per model for all of them (trackers sharing a ``ModelSet``; the close graphs for the epochs
-    whose prefix graphs ran ahead, the whole graphs for the others), then each tracker's ``finish``."""
+    """The estimates of closed epochs (of one or many trackers, each one's in epoch order): ``infer``
+    then ``finish_all``."""
+    return finish_all(pending, infer(pending))
+
+
+def infer(pending: Sequence[PendingEpoch]) -> dict[int, tuple[float, float]]:
+    """(distance, height) of each pending epoch that has an input, by index: one model call per model
+    for all of them (trackers sharing a ``ModelSet``; the close graphs for the epochs whose prefix graphs
+    ran ahead, the whole graphs for the others)."""
     outputs: dict[int, tuple[float, float]] = {}
     groups: dict[tuple[int, bool], list[int]] = {}
     for i, p in enumerate(pending):
@@ -557,6 +563,11 @@ def complete(pending: Sequence[PendingEpoch]) -> list[Estimate]:
             h = 0.0 if height is None else float(height[row : row + n].mean())
             outputs[i] = (d, h)
             row += n
+    return outputs
+
+
+def finish_all(pending: Sequence[PendingEpoch], outputs: dict[int, tuple[float, float]]) -> list[Estimate]:
+    """Each tracker's heading and dead-reckoning step of its epochs, given ``infer``'s outputs."""
     return [p.tracker.finish(p, *outputs.get(i, (0.0, 0.0))) for i, p in enumerate(pending)]
 
 
