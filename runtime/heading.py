@@ -15,6 +15,7 @@ first seconds, or to ``reference_deg`` (the sensors' own magnetic heading at sta
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -55,12 +56,52 @@ def tilt_quaternion(acc: np.ndarray) -> np.ndarray:
     return np.array([cr * cp, sr * cp, cr * sp, -sr * sp])
 
 
+# One sensor's heading changes in a window as circular sums: (sum of sin, sum of cos, count), radians.
+YawSums = tuple[float, float, int]
+
+
 class SensorHeading:
-    """Each sensor's yaw offset removed at its start, then a circular mean over the sensors."""
+    """Each sensor's yaw offset removed at its start, then a circular mean over the sensors.
+
+    ``epoch`` takes each sensor's yaws in the window; ``sums``/``extend_sums``/``epoch_from_sums`` give the
+    same heading from sums built while the window fills (most of them one sample ahead of the close, the
+    tracker's streaming path), for sensors past their first epoch."""
 
     def __init__(self) -> None:
         self._yaw0_deg: dict[int, float] = {}
         self.reference_deg: float = math.nan  # the sensors' own NED heading at start (90 - ENU yaw)
+
+    def sums(self, imu_id: int, yaw_deg: np.ndarray) -> YawSums | None:
+        """The circular sums of one sensor's heading changes (-(yaw - its start yaw)); None before the
+        sensor's first epoch, which sets its start yaw."""
+        yaw0 = self._yaw0_deg.get(imu_id)
+        if yaw0 is None:
+            return None
+        a = np.radians(yaw0 - yaw_deg)
+        a = a[np.isfinite(a)]
+        return float(np.sin(a).sum()), float(np.cos(a).sum()), int(a.size)
+
+    def extend_sums(self, imu_id: int, sums: YawSums, yaw_deg: Sequence[float]) -> YawSums:
+        """``sums`` with a few more yaws of the same sensor (plain floats: cheaper than numpy for a few)."""
+        yaw0 = self._yaw0_deg[imu_id]
+        s, c, n = sums
+        for y in yaw_deg:
+            if math.isfinite(y):
+                r = math.radians(yaw0 - y)
+                s += math.sin(r)
+                c += math.cos(r)
+                n += 1
+        return s, c, n
+
+    def epoch_from_sums(self, sums_by_imu: dict[int, YawSums]) -> float:
+        """``epoch`` of sensors given as sums (each past its first epoch)."""
+        per_imu = []
+        for imu_id in sorted(sums_by_imu):
+            s, c, n = sums_by_imu[imu_id]
+            if n == 0:
+                continue
+            per_imu.append(math.nan if math.hypot(s, c) < 1e-9 * n else math.degrees(math.atan2(s, c)))
+        return circular_mean_deg(per_imu) if per_imu else math.nan
 
     def epoch(self, yaw_by_imu: dict[int, np.ndarray]) -> float:
         """Relative heading (deg, NED, 0 = the heading at start) of one epoch from each used IMU's yaw

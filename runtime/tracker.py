@@ -28,7 +28,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from runtime.heading import AhrsHeading, SensorHeading, wrap_deg
+from runtime.heading import AhrsHeading, SensorHeading, YawSums, wrap_deg
 from runtime.models import ModelSet
 from runtime.position import DeadReckoning
 from runtime.prefix import WindowPrefix, build_prefix, complete_window
@@ -117,6 +117,8 @@ class PendingEpoch:
     # The prefix graphs' states of this epoch's input, per model (distance, height): the close graphs
     # finish it from the last column. None: the whole graphs run on ``x``.
     states: tuple[list[np.ndarray], list[np.ndarray] | None] | None = None
+    # Sensor heading: each used IMU's heading sums, built from its prefix (None: from ``yaws``).
+    yaw_sums: dict[int, YawSums] | None = None
 
 
 @dataclass
@@ -159,6 +161,7 @@ class _Imu:
         "staged_stamp",
         "staged_t",
         "staged_values",
+        "yaw_sums",
     )
 
     def __init__(self, capacity: int) -> None:
@@ -171,6 +174,7 @@ class _Imu:
         self.staged_values: list[tuple[float, ...]] = []  # acc xyz, gyr xyz, yaw
         self.prefix: WindowPrefix | None = None
         self.prefix_epoch = -1  # the epoch a prefix was tried for (prefix None: it could not be built)
+        self.yaw_sums: YawSums | None = None  # the prefix's heading sums (SensorHeading.sums)
 
     def commit(self) -> ImuRing:
         """The ring with every staged sample written to it."""
@@ -286,7 +290,7 @@ class Tracker:
             and imu.prefix_epoch != self._epoch
             and self.look_ahead.enabled
         ):
-            self._build_prefix(imu)
+            self._build_prefix(imu_id, imu)
         if t_s > self._leader_t_s:
             self._leader_t_s = t_s
             self._leader_t_us = t_us
@@ -322,15 +326,18 @@ class Tracker:
             pending.append(self._close_epoch())
         return self._deliver(pending)
 
-    def _build_prefix(self, imu: _Imu) -> None:
+    def _build_prefix(self, imu_id: int, imu: _Imu) -> None:
         """All of the current epoch's window this IMU's samples give before its last grid point (sensor
         heading only: the AHRS needs every sample in the ring at the close anyway)."""
         imu.prefix_epoch = self._epoch
         imu.prefix = None
+        imu.yaw_sums = None
         if self._ahrs is None and self._origin_us is not None:
             imu.prefix = build_prefix(imu.commit(), self._epoch, self._origin_us, self._grid, self.spec)
-            if imu.prefix is not None and self.models.streams is not None:
-                self._run_prefix_graphs()
+            if imu.prefix is not None:
+                imu.yaw_sums = self._sensor_heading.sums(imu_id, imu.prefix.yaw_deg)
+                if self.models.streams is not None:
+                    self._run_prefix_graphs()
 
     def _run_prefix_graphs(self) -> None:
         """Once every IMU still delivering has its prefix, the prefix graphs on the epoch's input so far
@@ -395,6 +402,7 @@ class Tracker:
         silent: list[int] = []
         gaps: list[int] = []
         from_prefix: dict[int, WindowPrefix] = {}
+        yaw_sums: dict[int, YawSums] | None = {} if self._ahrs is None else None
         for imu_id in sorted(self._imus):
             imu = self._imus[imu_id]
             ahrs_yaw = None
@@ -422,6 +430,13 @@ class Tracker:
                 gaps.append(imu_id)
                 continue
             windows[imu_id], stamp_ns, yaw = got
+            pre = from_prefix.get(imu_id)
+            if pre is not None and imu.yaw_sums is not None and yaw_sums is not None:
+                # The samples since the prefix: the yaws after the prefix's.
+                new = yaw[pre.yaw_deg.size :].tolist()
+                yaw_sums[imu_id] = self._sensor_heading.extend_sums(imu_id, imu.yaw_sums, new)
+            else:
+                yaw_sums = None
             window_end_ns = max(window_end_ns, stamp_ns)
             yaw_by_imu[imu_id] = yaw if ahrs_yaw is None else ahrs_yaw
         self._epoch = k + 1
@@ -461,6 +476,7 @@ class Tracker:
             problems=problems,
             degraded=len(ids) < len(self._imus),
             states=states,
+            yaw_sums=yaw_sums if ids else None,
         )
 
     def finish(self, p: PendingEpoch, distance_m: float, height_m: float) -> Estimate:
@@ -486,7 +502,10 @@ class Tracker:
                 status="no estimate: no IMU covered the epoch (" + "; ".join(problems) + ")",
                 valid=False,
             )
-        sensor_rel = self._sensor_heading.epoch(p.yaws if p.sensor_yaws is None else p.sensor_yaws)
+        if p.yaw_sums is not None:
+            sensor_rel = self._sensor_heading.epoch_from_sums(p.yaw_sums)
+        else:
+            sensor_rel = self._sensor_heading.epoch(p.yaws if p.sensor_yaws is None else p.sensor_yaws)
         rel = sensor_rel if self._ahrs is None else self._ahrs.epoch(p.yaws)
         if not math.isfinite(rel):
             problems.append("no orientation: heading held")

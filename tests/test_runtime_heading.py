@@ -48,6 +48,29 @@ def test_a_late_sensor_starts_at_the_others_heading() -> None:
     assert heading.epoch({1: np.full(5, -40.0), 2: np.full(5, 90.0)}) == pytest.approx(40.0)
 
 
+def test_the_heading_from_sums_is_the_epochs_heading() -> None:
+    """The streaming path's heading (sums of a window's first samples, then the last few added one by
+    one) equals ``epoch`` on the whole window: across the wrap, with NaN yaws, a sensor without any."""
+    rng = np.random.default_rng(4)
+    heading = SensorHeading()
+    starts = {1: 179.0, 2: -120.0, 3: 10.0}
+    heading.epoch({i: np.full(5, y0) for i, y0 in starts.items()})  # sets each sensor's start yaw
+    assert heading.sums(4, np.zeros(3)) is None  # not seen yet: no start yaw
+    for _ in range(20):
+        yaws = {i: y0 + rng.normal(0, 40) + rng.normal(0, 2, 121) for i, y0 in starts.items()}
+        yaws[1] = (yaws[1] + 180.0) % 360.0 - 180.0  # wrapped like a sensor's output
+        yaws[2][rng.integers(0, 121, 10)] = np.nan
+        yaws[3][:] = np.nan if rng.random() < 0.2 else yaws[3]
+        sums = {}
+        for i, y in yaws.items():
+            head = heading.sums(i, y[:-2])
+            assert head is not None
+            sums[i] = heading.extend_sums(i, head, [float(v) for v in y[-2:]])
+        expected = heading.epoch(yaws)
+        got = heading.epoch_from_sums(sums)
+        assert got == pytest.approx(expected, abs=1e-9) or (math.isnan(got) and math.isnan(expected))
+
+
 def test_no_orientation_gives_nan() -> None:
     assert math.isnan(SensorHeading().epoch({1: np.full(5, np.nan)}))
 

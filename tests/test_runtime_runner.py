@@ -7,9 +7,12 @@ import numpy as np
 import pytest
 from _runtime_support import FLIGHTS, HORIZONTAL_04, need_flight, need_models
 
-from runtime.flightlog import read_flight
+from runtime.codec import Decoder
+from runtime.contract import TRUTH_TOPIC, imu_id_from_topic
+from runtime.flightlog import iter_messages, read_flight, read_flight_meta
 from runtime.models import load_models
-from runtime.runner import run_log, run_log_detailed, summarize
+from runtime.runner import run_log, run_log_detailed, settings_for_log, summarize
+from runtime.tracker import LookAhead, Tracker
 
 
 @pytest.mark.parametrize("mode", ["rda", "ara"])
@@ -67,3 +70,33 @@ def test_summary_distance_rmse_uses_the_trainers_labels() -> None:
     assert summary.distance_rmse_m == pytest.approx(rmse, abs=1e-9)
     assert 0 < summary.final_error_pct < 100 and summary.distance_flown_m > 50
     assert summary.dropped == {k: 0 for k in summary.dropped}
+
+
+def test_windows_built_ahead_or_at_the_close_give_the_same_estimates() -> None:
+    """Look-ahead off (what a worker that is behind does): every window, heading and model call at the
+    close; on: prefixes, heading sums and (without streaming) whole models. Bit for bit the same."""
+    log = need_flight(FLIGHTS / "vertical" / "path_09.mcap")
+    models = load_models(need_models(), "vertical", streaming=False)
+    settings = settings_for_log(read_flight_meta(log), mode="rda")
+
+    def run(ahead: bool) -> list:
+        tracker = Tracker(settings, models, look_ahead=LookAhead(ahead))
+        decoder, out = Decoder(tracker), []
+        for m in iter_messages(log):
+            if m.topic == TRUTH_TOPIC:
+                decoder.truth_message(m.message, stamp_ns=m.log_time_ns)
+            else:
+                out += decoder.imu_message(imu_id_from_topic(m.topic), m.message, stamp_ns=m.log_time_ns)
+        return out + tracker.flush()
+
+    ahead, at_close = run(True), run(False)
+    assert len(ahead) == len(at_close) == 31
+    for a, b in zip(ahead, at_close, strict=True):
+        assert (a.delta_distance_m, a.delta_height_m, a.heading_deg, a.north_m, a.east_m, a.down_m) == (
+            b.delta_distance_m,
+            b.delta_height_m,
+            b.heading_deg,
+            b.north_m,
+            b.east_m,
+            b.down_m,
+        )
