@@ -11,7 +11,7 @@ built the first T-1 columns (``runtime.prefix``). So:
 - ``close`` graph: ``imu_last`` [N, C, 1] raw + the states -> ``delta`` [N]: layer by layer, the affected
   outputs = state + the kernel taps that reach the affected inputs only (2 of 3 taps, 1 of 3 in the
   last convolution: the close is bound by reading weights, so fewer taps is less time), then the rest of
-  the first fully connected layer and the head. About 2 % of the multiply-adds.
+  the first fully connected layer and the head. About 4 % of the multiply-adds.
 
 ``close(prefix(x[..., :-1]), x[..., -1:])`` equals the whole model on ``x`` up to float rounding (checked
 at export on real windows). The members of an ensemble run as grouped convolutions (one chain instead of
