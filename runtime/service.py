@@ -14,6 +14,7 @@ one over loopback (README command one), and the run ends with the summary agains
 from __future__ import annotations
 
 import collections
+import gc
 import signal
 import statistics
 import sys
@@ -67,6 +68,22 @@ def stop_on_signals(stop: threading.Event) -> Iterator[list[int]]:
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
+
+
+@contextmanager
+def long_lived_heap() -> Iterator[None]:
+    """While serving: what is loaded so far (onnxruntime, numpy, protobuf, the models) out of the garbage
+    collector's sight, and a first-generation threshold 30x Python's, because the hot path makes short-lived
+    tuples by the ten thousand per second (measured, 100 drones: max latency 36 vs 51 ms, p99 31 vs 33 ms).
+    Python's settings come back after (``main`` may run inside another program)."""
+    threshold = gc.get_threshold()
+    gc.freeze()
+    gc.set_threshold(20_000, 20, 20)
+    try:
+        yield
+    finally:
+        gc.set_threshold(*threshold)
+        gc.unfreeze()
 
 
 def epoch_line(e: Estimate) -> str:
@@ -318,7 +335,7 @@ def run_service(opts: ServiceOptions, out: TextIO = sys.stdout, err: TextIO = sy
     plan = plan_session(opts.zenoh)
     replay_zenoh = _replay_peer(plan.listen, plan.connect) if opts.replay else None
     stop = threading.Event()
-    with stop_on_signals(stop) as caught:
+    with stop_on_signals(stop) as caught, long_lived_heap():
         worker, replay_stats = _serve(
             opts, models, tracker_settings, plan, replay_zenoh, meta, stop, out, err
         )
