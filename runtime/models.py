@@ -42,6 +42,9 @@ _REQUIRED = (
     "sha256",
 )
 _FIX = "re-run `trainer export` to rebuild models/"
+# A streaming pair agrees with its whole model to float32 rounding (measured <= 1e-6 relative).
+_PAIR_RTOL = 1e-4
+_PAIR_ATOL_M = 1e-5
 
 
 @dataclass(frozen=True)
@@ -99,13 +102,35 @@ class StreamingModel:
     """The prefix/close pair of one model: ``prefix`` [N, C, T-1] -> states, ``close`` ([N, C, 1], states)
     -> [N] metres, equal to the whole graph on the whole window."""
 
-    def __init__(self, entry: ModelEntry, streaming: StreamingEntry, threads: int) -> None:
+    def __init__(self, entry: ModelEntry, streaming: StreamingEntry, threads: int, whole: Any) -> None:
         self.prefix_session = _session(*streaming.prefix, threads)
         self.close_session = _session(*streaming.close, threads)
         _check_streaming(entry, streaming, self.prefix_session, self.close_session)
         self._head = self.prefix_session.get_inputs()[0].name
         inputs = [i.name for i in self.close_session.get_inputs()]
         self._last, self._states = inputs[0], inputs[1:]
+        self._check_against(entry, whole)
+
+    def _check_against(self, entry: ModelEntry, whole: Any) -> None:
+        """The pair must give the whole model's outputs: on fixed pseudo-random windows (three of them, so
+        that a graph whose batch axis is not dynamic fails here, not in flight). A pair of another model
+        (same shapes, other weights) fails too."""
+        rng = np.random.default_rng(20261213)
+        x = rng.normal(0.0, 1.0, (3, len(CHANNELS), entry.window)).astype(np.float32)
+        x *= np.array([2, 2, 2, 60, 60, 60], np.float32)[:, None]
+        x[:, 2] += 9.81  # gravity on acc_z: windows like a level flight's
+        try:
+            want = whole.run(None, {entry.input_name: x})[0].reshape(-1)
+            got = self.close(
+                np.ascontiguousarray(x[:, :, -1:]), self.prefix(np.ascontiguousarray(x[:, :, :-1]))
+            )
+        except Exception as exc:  # onnxruntime's own error types: any failure here is the pair's fault
+            raise _fail(
+                f"{entry.path.name}: its streaming pair fails on a batch of 3 windows "
+                f"({type(exc).__name__}); {_FIX}"
+            ) from exc
+        if got.shape != want.shape or not np.allclose(got, want, rtol=_PAIR_RTOL, atol=_PAIR_ATOL_M):
+            raise _fail(f"{entry.path.name}: its streaming pair does not give the model's outputs; {_FIX}")
 
     def prefix(self, x_head: np.ndarray) -> list[np.ndarray]:
         return self.prefix_session.run(None, {self._head: x_head})
@@ -125,7 +150,9 @@ class OnnxModel:
         _check_graph(entry, self.session)
         self._input = entry.input_name
         self.stream = (
-            StreamingModel(entry, entry.streaming, threads) if streaming and entry.streaming else None
+            StreamingModel(entry, entry.streaming, threads, self.session)
+            if streaming and entry.streaming
+            else None
         )
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
@@ -326,6 +353,11 @@ def _check_streaming(entry: ModelEntry, streaming: StreamingEntry, prefix: Any, 
     p_in, p_out = prefix.get_inputs(), prefix.get_outputs()
     c_in, c_out = close.get_inputs(), close.get_outputs()
     path_p, path_c = streaming.prefix[0], streaming.close[0]
+    if entry.precision != "float32":
+        raise _fail(f"{entry.path}: only float32 models carry a streaming pair; {_FIX}")
+    tensors = [*p_in, *p_out, *c_in, *c_out]
+    if any(v.type != "tensor(float)" or not _dim_ok(v.shape[0] if v.shape else 1, None) for v in tensors):
+        raise _fail(f"{path_p.name}/{path_c.name}: not float32 tensors with a dynamic batch axis; {_FIX}")
     if len(p_in) != 1 or list(p_in[0].shape)[1:] != [c, t - 1] or len(p_out) != streaming.states:
         raise _fail(
             f"{path_p}: not a prefix graph for [N, {c}, {t}] windows with {streaming.states} states; {_FIX}"
@@ -334,6 +366,7 @@ def _check_streaming(entry: ModelEntry, streaming: StreamingEntry, prefix: Any, 
         len(c_in) != streaming.states + 1
         or list(c_in[0].shape)[1:] != [c, 1]
         or [i.name for i in c_in[1:]] != [o.name for o in p_out]
+        or [list(i.shape)[1:2] for i in c_in[1:]] != [list(o.shape)[1:2] for o in p_out]
         or len(c_out) != 1
         or len(c_out[0].shape) != 1
     ):

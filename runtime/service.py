@@ -73,17 +73,21 @@ def stop_on_signals(stop: threading.Event) -> Iterator[list[int]]:
 @contextmanager
 def long_lived_heap() -> Iterator[None]:
     """While serving: what is loaded so far (onnxruntime, numpy, protobuf, the models) out of the garbage
-    collector's sight, and a first-generation threshold 30x Python's, because the hot path makes short-lived
-    tuples by the ten thousand per second (measured, 100 drones: max latency 36 vs 51 ms, p99 31 vs 33 ms).
-    Python's settings come back after (``main`` may run inside another program)."""
+    collector's sight, and collections far rarer (thresholds 20000/20/20 instead of Python's 700/10/10),
+    because the hot path makes short-lived tuples by the ten thousand per second (measured, 100 drones: max
+    latency 36 vs 51 ms, p99 31 vs 33 ms). Python's settings come back after (``main`` may run inside
+    another program; one that froze objects itself keeps them frozen and the heap is not frozen here)."""
     threshold = gc.get_threshold()
-    gc.freeze()
+    freeze = gc.get_freeze_count() == 0
+    if freeze:
+        gc.freeze()
     gc.set_threshold(20_000, 20, 20)
     try:
         yield
     finally:
         gc.set_threshold(*threshold)
-        gc.unfreeze()
+        if freeze:
+            gc.unfreeze()
 
 
 def epoch_line(e: Estimate) -> str:
@@ -212,7 +216,8 @@ class Worker(threading.Thread):
         t2 = time.perf_counter()
         self._emit(estimates)
         t3 = time.perf_counter()
-        end_ns = max((e.window_end_ns for e in estimates if e.valid), default=0)
+        # The first closed epoch's: the one whose close ``first_closed`` is.
+        end_ns = next((e.window_end_ns for e in estimates if e.valid), 0)
         if end_ns and first_closed:
             self.stages_ms.append(
                 (

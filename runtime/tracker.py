@@ -6,13 +6,21 @@ own clock. Epoch k's window starts at k * window_s; it closes when every IMU sti
 at or past the window's last grid time. An IMU that has not got there once the others' clocks are
 ``silence_timeout_s`` further is left out of that epoch (and not waited for again until it delivers).
 The windows, the RDA average and the ARA batch are ``runtime.windows``' and the trainer's offline
-evaluation (``trainer.evaluate``) builds the very same ones, so both give the same distances.
+evaluation (``trainer.evaluate``) builds the very same ones, so both give the same distances
+(to float32 rounding where the streaming pair runs, below).
 
 A closed epoch is a ``PendingEpoch`` (its windows built) until the model outputs are in. By default the
 tracker runs the models at once and returns ``Estimate``s; given a ``sink`` list it appends the pending
 epochs there instead, so that a fleet worker can run the epochs of many drones in one onnxruntime call per
 model (``complete``). onnxruntime gives each row the same output whatever the batch (checked in the tests),
 so both ways give the same numbers.
+
+Look-ahead (``LookAhead``, on unless the worker is behind): when an IMU's sample reaches a window's
+second-to-last grid time, its window prefix is built (``runtime.prefix``) and its heading sums; once every
+IMU still delivering has one, the models' prefix graphs run on the epoch's input so far (``ModelSet.streams``)
+and the close only runs their close graphs on the last column. Where anything changed in between (an IMU
+silent, a gap, a ring committed since), the whole models run instead. The two agree to float32 rounding
+(<= 1e-6 m), so which one an epoch gets, which depends on arrival timing, does not show beyond that.
 
 Per sample the tracker only validates, unwraps the clock and appends to per-IMU staging lists; the staged
 samples go into the numpy ring buffers in bulk when an epoch needs them (the hot path of a fleet).

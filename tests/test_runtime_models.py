@@ -107,6 +107,15 @@ def test_streaming_pair_is_checked_like_the_model(models_copy: Path) -> None:
         load_models(models_copy, "horizontal")
     assert "prefix graph" in one_line(exc)
     entry["streaming"]["states"] -= 1
+    # Another model's pair (the same shapes, other weights) is refused on what it computes.
+    vertical = {e["task"]: e for e in data["models"] if e["trajectory"] == "vertical" and "streaming" in e}
+    d, h = vertical["distance"], vertical["height"]
+    d["streaming"], h["streaming"] = h["streaming"], d["streaming"]  # swapped: every file still listed
+    write_manifest(models_copy, data)
+    with pytest.raises(QuadnetError) as exc:
+        load_models(models_copy, "vertical")
+    assert "does not give the model's outputs" in one_line(exc)
+    d["streaming"], h["streaming"] = h["streaming"], d["streaming"]
     del entry["streaming"]
     write_manifest(models_copy, data)
     with pytest.raises(QuadnetError) as exc:

@@ -92,11 +92,43 @@ def test_windows_built_ahead_or_at_the_close_give_the_same_estimates() -> None:
     ahead, at_close = run(True), run(False)
     assert len(ahead) == len(at_close) == 31
     for a, b in zip(ahead, at_close, strict=True):
-        assert (a.delta_distance_m, a.delta_height_m, a.heading_deg, a.north_m, a.east_m, a.down_m) == (
-            b.delta_distance_m,
-            b.delta_height_m,
-            b.heading_deg,
-            b.north_m,
-            b.east_m,
-            b.down_m,
+        assert (a.delta_distance_m, a.delta_height_m) == (b.delta_distance_m, b.delta_height_m)
+        # The heading from sums: the same to float rounding (summed in another order).
+        assert (a.heading_deg, a.north_m, a.east_m, a.down_m) == pytest.approx(
+            (b.heading_deg, b.north_m, b.east_m, b.down_m), abs=1e-9
         )
+
+
+def test_an_imu_that_stops_after_its_prefix_falls_back_to_the_whole_models() -> None:
+    """IMU 3 goes silent just after its window prefix was built (and comes back 1.5 s later): those
+    epochs cannot use the prefix graphs' states (they were run on four IMUs' prefixes); the whole models
+    run on the three IMUs left, and every estimate is the one the tracker gives without any look-ahead."""
+    log = need_flight(HORIZONTAL_04)
+    models = load_models(need_models(), "horizontal")
+    if models.streams is None:
+        pytest.skip("the models directory has no streaming pairs")
+    settings = settings_for_log(read_flight_meta(log), mode="rda")
+    messages = list(iter_messages(log))
+    first_us = min(m.message.sensor_time_us for m in messages if imu_id_from_topic(m.topic))
+
+    def kept(m) -> bool:  # IMU 3 silent from just past epoch 10's second-to-last grid time to 12.5 s
+        t_s = (m.message.sensor_time_us - first_us) / 1e6
+        return not (imu_id_from_topic(m.topic) == 3 and 10.9847 <= t_s < 12.5)
+
+    def run(ahead: bool) -> tuple[list, Tracker]:
+        tracker = Tracker(settings, models, look_ahead=LookAhead(ahead))
+        decoder, out = Decoder(tracker), []
+        for m in messages:
+            if m.topic == TRUTH_TOPIC:
+                decoder.truth_message(m.message, stamp_ns=m.log_time_ns)
+            elif kept(m):
+                out += decoder.imu_message(imu_id_from_topic(m.topic), m.message, stamp_ns=m.log_time_ns)
+        return out + tracker.flush(), tracker
+
+    (ahead, tracker), (at_close, _) = run(True), run(False)
+    assert [e.imus_used for e in ahead] == [e.imus_used for e in at_close]
+    assert ahead[10].imus_used == (1, 2, 4) and ahead[9].imus_used == ahead[13].imus_used == (1, 2, 3, 4)
+    assert 0 < tracker.counters.streamed_epochs < len(ahead) - 1  # epoch 10 (at least) fell back
+    for a, b in zip(ahead, at_close, strict=True):
+        assert a.delta_distance_m == pytest.approx(b.delta_distance_m, abs=1e-5)
+        assert (a.north_m, a.east_m) == pytest.approx((b.north_m, b.east_m), abs=1e-4)

@@ -270,7 +270,12 @@ def export_run(
         command,
         s["settings"]["config"],
     )
-    entry["streaming"] = export_streaming(run.model, onnx_path, calib)
+    try:
+        entry["streaming"] = export_streaming(run.model, onnx_path, calib)
+    except QuadnetError as exc:  # a config the split does not cover (input pooling, batch norm)
+        if "streaming split" not in str(exc):
+            raise
+        print(f"export: {name}: no streaming pair ({exc})", file=sys.stderr)
     entries = [entry]
     if int8:
         q_name = model_name(trajectory, task, "int8")
