@@ -230,18 +230,7 @@ def _entry(root: Path, manifest_path: Path, index: int, item: Any) -> ModelEntry
             f"{where}: task/trajectory/precision {item['task']}/{item['trajectory']}/"
             f"{item['precision']} not one of {TASKS}/{TRAJECTORIES}/{PRECISIONS}; {_FIX}"
         )
-    file_name = str(item["file"])
-    path = root / file_name
-    if Path(file_name).name != file_name:
-        raise _fail(f"{where}: file {file_name!r} must be a plain file name inside {root}")
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError as exc:
-        raise _fail(f"{where}: {path} is missing; {_FIX}") from exc
-    except OSError as exc:
-        raise _fail(f"{where}: cannot read {path} ({exc.strerror})") from exc
-    if _sha256(data) != str(item["sha256"]).lower():
-        raise _fail(f"{path}: sha256 does not match {MANIFEST} (file changed or corrupt); {_FIX}")
+    path, data = _checked_file(root, where, item)
     inp, out = item["input"], item["output"]
     try:
         rate, window = float(item["sample_rate_hz"]), int(item["window"])
@@ -278,6 +267,7 @@ def _entry(root: Path, manifest_path: Path, index: int, item: Any) -> ModelEntry
 
 
 def _checked_file(root: Path, where: str, item: Any) -> tuple[Path, bytes]:
+    """The bytes of the file an entry names (``file``, ``sha256``), read once and checked."""
     try:
         file_name, sha = str(item["file"]), str(item["sha256"]).lower()
     except (KeyError, TypeError) as exc:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import sys
 import warnings
 from collections.abc import Sequence
@@ -42,27 +43,39 @@ def sha256_of(path: Path) -> str:
 
 def export_onnx(model, path: Path) -> Path:
     """Write ``model`` (a QuadNet) as ONNX with a dynamic batch axis, and check the file."""
-    import onnx
     import torch
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model = model.eval()
     dummy = torch.zeros(2, model.config.in_channels, model.config.window_samples)
+    return _torch_export(model, dummy, path, [INPUT_NAME], [OUTPUT_NAME])
+
+
+def _torch_export(module, dummy, path: Path, input_names: list[str], output_names: list[str]) -> Path:
+    """``module`` to ONNX (TorchScript exporter), every input and output with a dynamic batch axis N."""
+    import onnx
+    import torch
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
         torch.onnx.export(
-            model,
+            module,
             (dummy,),
             str(path),
-            input_names=[INPUT_NAME],
-            output_names=[OUTPUT_NAME],
-            dynamic_axes={INPUT_NAME: {0: "N"}, OUTPUT_NAME: {0: "N"}},
+            input_names=input_names,
+            output_names=output_names,
+            dynamic_axes={name: {0: "N"} for name in (*input_names, *output_names)},
             opset_version=OPSET,
             dynamo=False,
         )
     onnx.checker.check_model(onnx.load(str(path)), full_check=True)
     return path
+
+
+def _max_rel(got: np.ndarray, ref: np.ndarray) -> float:
+    """Largest |got - ref| / max(|ref|, ATOL / RTOL): relative, absolute near zero."""
+    return float(np.max(np.abs(got - ref) / np.maximum(np.abs(ref), ATOL_M / RTOL)))
 
 
 def export_streaming(model, float_path: Path, x: np.ndarray) -> dict:
@@ -79,27 +92,15 @@ def export_streaming(model, float_path: Path, x: np.ndarray) -> dict:
     stem = Path(float_path).with_suffix("")
     prefix_path, close_path = Path(f"{stem}_prefix.onnx"), Path(f"{stem}_close.onnx")
     dummy = torch.zeros(2, model.config.in_channels, model.config.window_samples - 1)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
-        torch.onnx.export(
-            prefix,
-            (dummy,),
-            str(prefix_path),
-            input_names=[HEAD_INPUT],
-            output_names=names,
-            dynamic_axes={HEAD_INPUT: {0: "N"}, **{name: {0: "N"} for name in names}},
-            opset_version=OPSET,
-            dynamo=False,
-        )
-    onnx.checker.check_model(onnx.load(str(prefix_path)), full_check=True)
+    _torch_export(prefix, dummy, prefix_path, [HEAD_INPUT], names)
     onnx.save(close_graph(prefix.fused, OPSET, OUTPUT_NAME), str(close_path))
     with torch.no_grad():
         ref = model.eval()(torch.from_numpy(x)).numpy()
     states = onnx_session(prefix_path).run(None, {HEAD_INPUT: np.ascontiguousarray(x[:, :, :-1])})
     feed = {LAST_INPUT: np.ascontiguousarray(x[:, :, -1:]), **dict(zip(names, states, strict=True))}
     got = onnx_session(close_path).run(None, feed)[0]
-    rel = float(np.max(np.abs(got - ref) / np.maximum(np.abs(ref), ATOL_M / RTOL)))
-    if got.shape != ref.shape or rel > RTOL:
+    rel = _max_rel(got, ref) if got.shape == ref.shape else math.inf
+    if rel > RTOL:
         raise QuadnetError(f"{close_path}: the streaming pair differs from torch by {rel:.2e} relative")
     return {
         "prefix": {"file": prefix_path.name, "sha256": sha256_of(prefix_path), "input": HEAD_INPUT},
@@ -120,7 +121,7 @@ def onnx_vs_torch(model, onnx_path: Path, x: np.ndarray) -> float:
     got = onnx_session(onnx_path).run(None, {INPUT_NAME: x})[0]
     if got.shape != ref.shape:
         raise QuadnetError(f"{onnx_path}: output shape {got.shape}, torch gives {ref.shape}")
-    rel = float(np.max(np.abs(got - ref) / np.maximum(np.abs(ref), ATOL_M / RTOL)))
+    rel = _max_rel(got, ref)
     if rel > RTOL:
         raise QuadnetError(f"{onnx_path}: onnxruntime differs from torch by {rel:.2e} relative (> {RTOL})")
     return rel
