@@ -29,7 +29,7 @@ from runtime.core.manifest import TRAJECTORIES
 from runtime.core.windows import MODES
 from runtime.edge.arguments import show_defaults, zenoh_options, zenoh_settings
 from runtime.edge.process import EXIT_INTERRUPTED
-from runtime.edge.settings import DEFAULTS, HEADINGS, RunSettings, ViewSettings
+from runtime.edge.settings import DEFAULTS, HEADINGS, MODELS, RunSettings, ViewSettings
 
 # subcommand module -> each defines register(subparsers) and sets args.run
 COMMAND_MODULES = (
@@ -79,10 +79,19 @@ def build_parser() -> argparse.ArgumentParser:
         "matches, so that runtimes behind one router share a fleet",
     )
     parser.add_argument(
+        "--model",
+        choices=MODELS,
+        default=None,
+        help="displacement: the displacement-vector model with its uncertainty; distance: the paper's scalar "
+        "distance (and height) models of the trajectory (default: displacement when the manifest has one)",
+    )
+    parser.add_argument(
         "--trajectory",
         choices=TRAJECTORIES,
-        default="horizontal",
-        help="which models to run (default %(default)s; with --replay: taken from the log's metadata)",
+        default=None,
+        help="the flight's trajectory (default: with --replay the log's, else unknown): the scalar models "
+        "need it; the displacement path serves any, and on vertical flights takes the up axis from the "
+        "height model, calibrated on the first seconds of truth",
     )
     parser.add_argument(
         "--heading",
@@ -185,6 +194,7 @@ def run_main(args: argparse.Namespace) -> int:
         mode=args.mode,
         drone_id=args.drone,
         trajectory=args.trajectory,
+        model=args.model,
         heading=args.heading,
         imu_to_truth_offset_s=args.imu_to_truth_offset_s,
         precision="int8" if args.int8 else "float32",

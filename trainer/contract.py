@@ -118,6 +118,8 @@ def check_windows(flights_dir: Path, entry: ModelEntry) -> np.ndarray:
     from runtime.flightlog import read_flight
 
     folder, test = entry.split.get("folder", entry.trajectory), entry.split.get("test")
+    if isinstance(test, dict) and test:  # a model of several folders (displacement): the first one's
+        folder, test = next(iter(test.items()))
     if test is None:
         raise QuadnetError(f"{entry.name}: the manifest names no test flight to check the outputs on")
     path = flight_file(flights_dir, str(folder), int(test))

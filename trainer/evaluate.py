@@ -22,7 +22,7 @@ from runtime.core.scoring import metrics
 from runtime.core.windows import DEFAULT_WINDOW, MODES, EpochWindows, WindowSpec, epoch_outputs, epoch_windows
 from runtime.edge.inference import onnx_session
 
-Predictor = Callable[[np.ndarray], np.ndarray]  # float32 [N, 6, T] -> [N] metres
+Predictor = Callable[[np.ndarray], np.ndarray]  # float32 [N, 6, T] -> [N] metres ([N, 6] displacement)
 # Offline evaluation runs whole flights in one batch: both cores.
 EVAL_THREADS = 2
 
@@ -36,7 +36,7 @@ def as_predictor(session_or_model: object) -> Predictor:
         name = sess.get_inputs()[0].name
 
         def run_onnx(x: np.ndarray) -> np.ndarray:
-            return np.asarray(sess.run(None, {name: x})[0], np.float32).reshape(-1)
+            return _rows(np.asarray(sess.run(None, {name: x})[0], np.float32))
 
         return run_onnx
     if hasattr(session_or_model, "state_dict"):
@@ -46,12 +46,17 @@ def as_predictor(session_or_model: object) -> Predictor:
 
         def run_torch(x: np.ndarray) -> np.ndarray:
             with torch.no_grad():
-                return module(torch.from_numpy(x)).numpy().astype(np.float32).reshape(-1)
+                return _rows(module(torch.from_numpy(x)).numpy().astype(np.float32))
 
         return run_torch
     if callable(session_or_model):
         return session_or_model
     raise QuadnetError(f"cannot predict with a {type(session_or_model).__name__}")
+
+
+def _rows(out: np.ndarray) -> np.ndarray:
+    """A scalar model's [N] (or [N, 1]) as [N]; a displacement model's [N, 6] as it is."""
+    return out if out.ndim == 2 and out.shape[1] > 1 else out.reshape(-1)
 
 
 def predict_windows(ew: EpochWindows, predictor: Predictor, mode: str, imu_ids: Sequence[int]) -> tuple:
@@ -115,9 +120,10 @@ def evaluate_flight(
 def decimated(log: FlightLog, factor: int = 2, mean: bool = True) -> FlightLog:
     """The flight as a slower stream delivers it (factor 2: the 60 Hz of a live Xsens DOT BLE link).
 
-    ``mean``: each block of ``factor`` samples becomes its mean at the block's mean time, as a sensor that
-    integrates its fast internal samples outputs; otherwise every ``factor``-th sample (plain decimation,
-    the worst case: vibration aliases). The runtime's windows then interpolate back onto the model's grid."""
+    ``mean``: each block of ``factor`` samples becomes its mean at the block's mean time (the yaw's as an
+    angle), as a sensor that integrates its fast internal samples outputs; otherwise every ``factor``-th
+    sample (plain decimation, the worst case: vibration aliases). The runtime's windows then interpolate
+    back onto the model's grid."""
     import dataclasses
 
     if factor < 1:
@@ -135,6 +141,16 @@ def decimated(log: FlightLog, factor: int = 2, mean: bool = True) -> FlightLog:
             elif f.name == "sensor_time_us":
                 block = v[:n].astype(np.int64).reshape(-1, factor)
                 changes[f.name] = np.rint(block.mean(1)).astype(v.dtype)
+            elif f.name == "euler_deg":  # angles: the yaw's mean as an angle (179 and -179 average to 180)
+                block = v[:n].reshape(-1, factor, 3)
+                yaw = np.radians(block[..., 2])
+                changes[f.name] = np.concatenate(
+                    [
+                        block[..., :2].mean(1),
+                        np.degrees(np.arctan2(np.sin(yaw).mean(1), np.cos(yaw).mean(1)))[:, None],
+                    ],
+                    axis=1,
+                )
             else:
                 changes[f.name] = v[:n].reshape(-1, factor, *v.shape[1:]).mean(1)
         return dataclasses.replace(imu, **changes)

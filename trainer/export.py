@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.core.errors import QuadnetError
+from runtime.core.labels import DISPLACEMENT
 from runtime.core.manifest import (
     INPUT_NAME,
     OUTPUT_NAME,
@@ -38,26 +39,27 @@ from runtime.core.manifest import (
 from runtime.core.windows import WindowSpec, to_model_input
 from runtime.edge.inference import onnx_session
 from trainer.contract import flight_rows, stamp_entry
-from trainer.runs import RUNS_DIR, RunSummary, load_run
+from trainer.runs import RUNS_DIR, RunSummary, load_run, run_task
 from trainer.splits import FLIGHTS_DIR, flight_file
 
 OPSET = 17
-SHIPPED_RUNS = ("D3-distance", "D4-distance", "D4-height")
+SHIPPED_RUNS = ("D3-distance", "D4-distance", "D4-height", "HV-displacement")
 
 
 def file_ref(path: Path) -> FileRef:
     return FileRef(Path(path).name, sha256_hex(Path(path).read_bytes()))
 
 
-def export_onnx(model, path: Path) -> Path:
-    """Write ``model`` (a QuadNet) as ONNX with a dynamic batch axis, and check the file."""
+def export_onnx(model, path: Path, output_name: str = OUTPUT_NAME) -> Path:
+    """Write ``model`` (a QuadNet, or a displacement model) as ONNX with a dynamic batch axis, and check
+    the file."""
     import torch
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     model = model.eval()
     dummy = torch.zeros(2, model.config.in_channels, model.config.window_samples)
-    return _torch_export(model, dummy, path, [INPUT_NAME], [OUTPUT_NAME])
+    return _torch_export(model, dummy, path, [INPUT_NAME], [output_name])
 
 
 def _torch_export(module, dummy, path: Path, input_names: list[str], output_names: list[str]) -> Path:
@@ -81,7 +83,7 @@ def _torch_export(module, dummy, path: Path, input_names: list[str], output_name
     return path
 
 
-def export_streaming(model, float_path: Path, x: np.ndarray) -> StreamingPair:
+def export_streaming(model, float_path: Path, x: np.ndarray, output_name: str = OUTPUT_NAME) -> StreamingPair:
     """The prefix and close graphs of ``model`` beside ``float_path``, checked on windows ``x`` against
     torch (close(prefix(head), last) vs the whole model); the manifest entry's streaming pair."""
     import onnx
@@ -95,7 +97,7 @@ def export_streaming(model, float_path: Path, x: np.ndarray) -> StreamingPair:
     prefix_path, close_path = Path(f"{stem}_prefix.onnx"), Path(f"{stem}_close.onnx")
     dummy = torch.zeros(2, model.config.in_channels, model.config.window_samples - 1)
     _torch_export(prefix, dummy, prefix_path, [HEAD_INPUT], names)
-    onnx.save(close_graph(prefix.fused, OPSET, OUTPUT_NAME), str(close_path))
+    onnx.save(close_graph(prefix.fused, OPSET, output_name), str(close_path))
     with torch.no_grad():
         ref = model.eval()(torch.from_numpy(x)).numpy()
     states = onnx_session(prefix_path, 2).run(None, {HEAD_INPUT: np.ascontiguousarray(x[:, :, :-1])})
@@ -142,7 +144,7 @@ class WindowReader:
 
 def float_layers(graph) -> list[str]:
     """Names of every member's first convolution (fed by the normalization) and last fully connected layer
-    (feeding the output): the layers that stay float32 in the int8 copy."""
+    (the one no ReLU follows: it feeds the output): the layers that stay float32 in the int8 copy."""
     producer = {out: node for node in graph.node for out in node.output}
     consumers: dict[str, list] = {}
     for node in graph.node:
@@ -152,7 +154,7 @@ def float_layers(graph) -> list[str]:
     for node in graph.node:
         if node.op_type == "Conv" and getattr(producer.get(node.input[0]), "op_type", "") == "Div":
             keep.append(node.name)
-        if node.op_type == "Gemm" and any(c.op_type == "Squeeze" for c in consumers.get(node.output[0], [])):
+        if node.op_type == "Gemm" and not any(c.op_type == "Relu" for c in consumers.get(node.output[0], [])):
             keep.append(node.name)
     return keep
 
@@ -211,6 +213,11 @@ def export_run(
 ) -> list[ModelEntry]:
     """Export one trained run (checkpoint + summary) to ONNX (+ int8); returns its manifest entries."""
     from trainer.evaluate import evaluate_flight
+
+    if run_task(run_dir) == DISPLACEMENT:
+        from trainer.displacement_export import export_displacement_run
+
+        return export_displacement_run(run_dir, models_dir, flights_dir, int8, command, calib_windows)
 
     run = load_run(run_dir)
     s = run.summary
@@ -292,7 +299,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--runs", type=Path, default=RUNS_DIR, help="folder of trained runs (default runs/)")
     p.add_argument(
-        "--names", nargs="+", default=list(SHIPPED_RUNS), help="runs to export (default: the shipped three)"
+        "--names", nargs="+", default=list(SHIPPED_RUNS), help="runs to export (default: the shipped four)"
     )
     p.add_argument("--models", type=Path, default=Path("models"), help="output folder (default models/)")
     p.add_argument(

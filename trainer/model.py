@@ -178,3 +178,62 @@ def build_model(config: ModelConfig | str, device: str | torch.device | None = N
 
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
+
+
+class DisplacementNet(QuadNet):
+    """QuadNet with a 6-wide last layer: the epoch's displacement (forward, left, up; metres) and each
+    axis' log-variance (ln m^2). Normalization inside: per-channel input, per-axis target mean and std."""
+
+    AXES = 3
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__(config)
+        self.head[-1] = nn.Linear(self.head[-1].in_features, 2 * self.AXES)
+        self.register_buffer("target_mean", torch.zeros(self.AXES))
+        self.register_buffer("target_std", torch.ones(self.AXES))
+
+    def set_normalization(  # type: ignore[override]
+        self,
+        input_mean: torch.Tensor,
+        input_std: torch.Tensor,
+        target_mean: torch.Tensor,
+        target_std: torch.Tensor,
+    ) -> None:
+        self.input_mean.copy_(torch.as_tensor(input_mean, dtype=torch.float32))
+        self.input_std.copy_(torch.as_tensor(input_std, dtype=torch.float32).clamp_min(1e-6))
+        self.target_mean.copy_(torch.as_tensor(target_mean, dtype=torch.float32))
+        self.target_std.copy_(torch.as_tensor(target_std, dtype=torch.float32).clamp_min(1e-3))
+
+    def normalized(self, x: torch.Tensor) -> torch.Tensor:
+        """[N, 6]: the normalized means, then the log-variances of the normalized targets (the loss's)."""
+        x = (x - self.input_mean[:, None]) / self.input_std[:, None]
+        return self.head(self.features(x))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        z = self.normalized(x)
+        mu = z[:, : self.AXES] * self.target_std + self.target_mean
+        return torch.cat([mu, z[:, self.AXES :] + 2.0 * torch.log(self.target_std)], dim=1)
+
+
+def gaussian_mixture(outputs: torch.Tensor) -> torch.Tensor:
+    """Members' [K, N, 2m] outputs (m means, m log-variances) -> their equally weighted mixture [N, 2m]:
+    the mean of the means and the log of (the mean of the variances + the variance of the means)."""
+    m = outputs.shape[-1] // 2
+    means, log_vars = outputs[..., :m], outputs[..., m:]
+    mu = means.mean(0)
+    var = torch.exp(log_vars).mean(0) + ((means - mu) ** 2).mean(0)
+    return torch.cat([mu, torch.log(var)], dim=-1)
+
+
+class DisplacementEnsemble(nn.Module):
+    """Several DisplacementNets (different seeds) as one graph: the mixture of their predictions."""
+
+    def __init__(self, config: ModelConfig, members: int) -> None:
+        super().__init__()
+        if members < 1:
+            raise QuadnetError(f"an ensemble needs at least one member, got {members}")
+        self.config = config
+        self.members = nn.ModuleList(DisplacementNet(config) for _ in range(members))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return gaussian_mixture(torch.stack([m(x) for m in self.members]))

@@ -9,7 +9,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from runtime.core.errors import QuadnetError
-from runtime.core.labels import TASKS
+from runtime.core.labels import DISPLACEMENT, TASKS
 from trainer.samples import SampleSettings
 
 AUGMENTS = ("rda", "mix", "single", "all")
@@ -44,10 +44,13 @@ class TrainSettings:
     ema_decay: float = 0.0  # > 0: validate and keep an exponential moving average of the weights
     seed: int = 0
     threads: int = 2
+    # Displacement only: epochs of mean-squared error before the Gaussian negative log-likelihood (the
+    # variance head learns on the detached means meanwhile); no early stopping, max_epochs are run.
+    warmup_epochs: int = 3
 
     def __post_init__(self) -> None:
-        if self.task not in TASKS:
-            raise QuadnetError(f"unknown task {self.task!r}; choose one of {TASKS}")
+        if self.task not in (*TASKS, DISPLACEMENT):
+            raise QuadnetError(f"unknown task {self.task!r}; choose one of {(*TASKS, DISPLACEMENT)}")
         if self.augment not in AUGMENTS:
             raise QuadnetError(f"unknown augment {self.augment!r}; choose one of {AUGMENTS}")
         if self.max_epochs < 1 or self.batch_size < 1 or not self.lr > 0:
@@ -96,6 +99,18 @@ def recipe(
         replace(r.samples, stride_samples=stride or r.samples.stride_samples, correct_offset=correct_offset),
         r.members if members is None else members,
     )
+
+
+def displacement_recipe(config: str = "edge", seed: int = 0) -> Recipe:
+    """The displacement model's recipe, chosen on validation flights (reports/crossval.md, "Displacement":
+    /work/notes/displacement.md's 4-fold screening): the scalar recipe's augmentations and optimizer, 10
+    fixed epochs (no early stopping: nothing is selected on held-out flights), MSE for the first 3 then
+    Gaussian NLL, 4 members that differ by their seed only, each trained on every training flight."""
+    if config == "tiny":
+        train = TrainSettings(config="tiny", max_epochs=2, warmup_epochs=1, batch_size=256)
+        return Recipe(replace(train, task=DISPLACEMENT, seed=seed), SampleSettings(30), 2)
+    train = TrainSettings(config=config, task=DISPLACEMENT, max_epochs=10, warmup_epochs=3, seed=seed)
+    return Recipe(train, SampleSettings(), EDGE_MEMBERS)
 
 
 def add_recipe_options(p: argparse.ArgumentParser) -> None:

@@ -197,8 +197,21 @@ class Run:
     summary: RunSummary
 
 
-def write_run(run_dir: Path, state_dict: dict, summary: RunSummary) -> Path:
-    """The run folder: the weights, then the summary (replaced in one step, so it marks a finished run)."""
+def run_task(run_dir: Path) -> str:
+    """The task a finished run was trained for (its summary's settings), before reading it as its type:
+    a displacement run has its own summary (``trainer.displacement_run``)."""
+    path = Path(run_dir) / SUMMARY
+    try:
+        return str(json.loads(path.read_text())["settings"]["task"])
+    except FileNotFoundError as exc:
+        raise QuadnetError(f"{Path(run_dir)} is not a finished run (no {SUMMARY}); {RETRAIN}") from exc
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise QuadnetError(f"{path} is not a run summary of this trainer ({exc!r}); {RETRAIN}") from exc
+
+
+def write_run(run_dir: Path, state_dict: dict, summary: RunSummary | Any) -> Path:
+    """The run folder: the weights, then the summary (anything with ``to_json``; replaced in one step, so it
+    marks a finished run)."""
     import torch
 
     run_dir = Path(run_dir)

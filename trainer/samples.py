@@ -20,7 +20,7 @@ import numpy as np
 
 from runtime.core.errors import QuadnetError
 from runtime.core.flight import FlightLog
-from runtime.core.labels import TASKS, task_labels
+from runtime.core.labels import DISPLACEMENT, TASKS, displacement_labels, task_labels
 from runtime.core.timebase import imu_times_s
 from runtime.core.windows import DEFAULT_WINDOW, WindowSpec, channel_values, covers
 
@@ -50,7 +50,8 @@ class FlightWindows:
     start_s: np.ndarray  # [M]
     windows: np.ndarray  # [M, K, 6, T] float32, zeros where not healthy
     healthy: np.ndarray  # [M, K] bool
-    labels: dict[str, np.ndarray] = field(default_factory=dict)  # task -> [M], NaN where truth misses
+    # task -> [M] ([M, 3] for displacement), NaN where truth misses
+    labels: dict[str, np.ndarray] = field(default_factory=dict)
     stride_samples: int = DEFAULT_SAMPLES.stride_samples
     spec: WindowSpec = DEFAULT_WINDOW
 
@@ -109,7 +110,7 @@ def flight_windows(
         oks.append(ok)
     windows = np.stack(wins, axis=1)
     healthy = np.stack(oks, axis=1)
-    labels = {task: task_labels(log, starts, task, settings.correct_offset, spec) for task in tasks}
+    labels = {task: _labels(log, starts, task, settings, spec) for task in tasks}
     keep = healthy.any(axis=1)
     return FlightWindows(
         flight=log.name,
@@ -121,6 +122,13 @@ def flight_windows(
         stride_samples=settings.stride_samples,
         spec=spec,
     )
+
+
+def _labels(log: FlightLog, starts: np.ndarray, task: str, settings: SampleSettings, spec: WindowSpec):
+    """[M] for a scalar task, [M, 3] (forward, left, up) for displacement."""
+    if task == DISPLACEMENT:
+        return displacement_labels(log, starts, settings.correct_offset, spec).values
+    return task_labels(log, starts, task, settings.correct_offset, spec)
 
 
 def flight_paths(flights_dir: Path, folder: str) -> dict[int, Path]:

@@ -15,7 +15,9 @@ built the first T-1 columns (``runtime.edge.lookahead``). So:
 
 ``close(prefix(x[..., :-1]), x[..., -1:])`` equals the whole model on ``x`` up to float rounding (checked
 at export on real windows). The members of an ensemble run as grouped convolutions (one chain instead of
-one per member) and their output de-normalization and mean are folded into the last layer.
+one per member) and their output de-normalization and mean are folded into the last layer. A displacement
+model's 6 outputs per member (3 means, 3 log-variances) are de-normalized in the last layer too, and the
+members combined after it as their mixture (the log of mean variance + variance of the means: not linear).
 """
 
 from __future__ import annotations
@@ -27,7 +29,16 @@ from torch import nn
 from torch.nn import functional as F
 
 from runtime.core.errors import QuadnetError
-from trainer.model import ModelConfig, QuadNet, QuadNetEnsemble
+from trainer.model import (
+    DisplacementEnsemble,
+    DisplacementNet,
+    ModelConfig,
+    QuadNet,
+    QuadNetEnsemble,
+    gaussian_mixture,
+)
+
+Model = QuadNetEnsemble | QuadNet | DisplacementEnsemble | DisplacementNet
 
 HEAD_INPUT = "imu_head"
 LAST_INPUT = "imu_last"
@@ -103,9 +114,11 @@ class FusedEnsemble(nn.Module):
     """The members of a QuadNetEnsemble (or one QuadNet) as one chain of grouped convolutions; the fully
     connected layers as convolutions too (the first one a kernel over the whole last feature map)."""
 
-    def __init__(self, model: QuadNetEnsemble | QuadNet) -> None:
+    def __init__(self, model: Model) -> None:
         super().__init__()
-        members = list(model.members) if isinstance(model, QuadNetEnsemble) else [model]
+        members = (
+            list(model.members) if isinstance(model, QuadNetEnsemble | DisplacementEnsemble) else [model]
+        )
         cfg = members[0].config
         self.config, self.k = cfg, len(members)
         self.plan = tail_plan(cfg)
@@ -127,18 +140,36 @@ class FusedEnsemble(nn.Module):
         self.fc1_b = nn.Parameter(torch.cat([f[0].bias for f in fcs]).detach().clone())
         self.fc2_w = nn.Parameter(torch.cat([f[1].weight for f in fcs])[:, :, None].detach().clone())
         self.fc2_b = nn.Parameter(torch.cat([f[1].bias for f in fcs]).detach().clone())
-        # The mean of the members' de-normalized outputs: one dense layer over their concatenated hidden.
-        w3 = torch.cat([f[2].weight * m.target_std / k for f, m in zip(fcs, members, strict=True)], 1)
-        b3 = sum((f[2].bias * m.target_std + m.target_mean) / k for f, m in zip(fcs, members, strict=True))
-        self.fc3_w = nn.Parameter(w3[:, :, None].detach().clone())
-        self.fc3_b = nn.Parameter(torch.as_tensor(b3).reshape(1).detach().clone())
+        self.width = fcs[0][2].out_features
+        if self.width == 1:
+            # The mean of the members' de-normalized outputs: one dense layer over their concatenated hidden.
+            w3 = torch.cat([f[2].weight * m.target_std / k for f, m in zip(fcs, members, strict=True)], 1)
+            b3 = sum(
+                (f[2].bias * m.target_std + m.target_mean) / k for f, m in zip(fcs, members, strict=True)
+            )
+            self.fc3_w = nn.Parameter(w3[:, :, None].detach().clone())
+            self.fc3_b = nn.Parameter(torch.as_tensor(b3).reshape(1).detach().clone())
+        else:
+            # Each member's outputs de-normalized (means * std + mean, log-variances + 2 log std): a grouped
+            # layer; the mixture follows it.
+            w3, b3 = [], []
+            for f, m in zip(fcs, members, strict=True):
+                scale = torch.cat([m.target_std, torch.ones_like(m.target_std)])
+                shift = torch.cat([m.target_mean, 2.0 * torch.log(m.target_std)])
+                w3.append(f[2].weight * scale[:, None])
+                b3.append(f[2].bias * scale + shift)
+            self.fc3_w = nn.Parameter(torch.cat(w3)[:, :, None].detach().clone())
+            self.fc3_b = nn.Parameter(torch.cat(b3).detach().clone())
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         return (x.repeat(1, self.k, 1) - self.mean) * self.inv_std
 
     def head(self, fc1_pre: torch.Tensor) -> torch.Tensor:
         h = F.relu(F.conv1d(F.relu(fc1_pre), self.fc2_w, self.fc2_b, groups=self.k))
-        return F.conv1d(h, self.fc3_w, self.fc3_b).reshape(-1)
+        if self.width == 1:
+            return F.conv1d(h, self.fc3_w, self.fc3_b).reshape(-1)
+        out = F.conv1d(h, self.fc3_w, self.fc3_b, groups=self.k).reshape(-1, self.k, self.width)
+        return gaussian_mixture(out.transpose(0, 1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """The whole model (the reference the split is checked against)."""
@@ -235,9 +266,16 @@ def close_graph(fused: FusedEnsemble, opset: int, output_name: str):
             "Conv", ["fc1_relu", const("fc2_w", f.fc2_w), const("fc2_b", f.fc2_b)], ["fc2"], group=f.k
         ),
         helper.make_node("Relu", ["fc2"], ["fc2_relu"]),
-        helper.make_node("Conv", ["fc2_relu", const("fc3_w", f.fc3_w), const("fc3_b", f.fc3_b)], ["fc3"]),
-        helper.make_node("Reshape", ["fc3", const("flat", np.array([-1], np.int64))], [output_name]),
     ]
+    if f.width == 1:
+        nodes += [
+            helper.make_node("Conv", ["fc2_relu", const("fc3_w", f.fc3_w), const("fc3_b", f.fc3_b)], ["fc3"]),
+            helper.make_node("Reshape", ["fc3", const("flat", np.array([-1], np.int64))], [output_name]),
+        ]
+        out_shape: list = ["N"]
+    else:
+        nodes += _mixture_nodes(f, const, output_name)
+        out_shape = ["N", f.width]
     with torch.no_grad():
         shapes = [
             s.shape[1:] for s in StreamingPrefix(f)(torch.zeros(1, channels, f.config.window_samples - 1))
@@ -251,7 +289,7 @@ def close_graph(fused: FusedEnsemble, opset: int, output_name: str):
         nodes,
         "quadnet_close",
         inputs,
-        [helper.make_tensor_value_info(output_name, TensorProto.FLOAT, ["N"])],
+        [helper.make_tensor_value_info(output_name, TensorProto.FLOAT, out_shape)],
         initializer=init,
     )
     # The lowest IR version the opset allows (8 for opset 17, what torch's exporter writes), not the newest
@@ -267,7 +305,50 @@ def close_graph(fused: FusedEnsemble, opset: int, output_name: str):
     return model
 
 
-def split(model: QuadNetEnsemble | QuadNet) -> tuple[StreamingPrefix, StreamingClose, int]:
+def _mixture_nodes(f: FusedEnsemble, const, output_name: str) -> list:
+    """The close graph's tail for a displacement model: each member's de-normalized outputs, then their
+    mixture (``trainer.model.gaussian_mixture``) as [N, 2m]."""
+    import numpy as np
+    from onnx import helper
+
+    m = f.width // 2
+    i64 = np.int64
+    return [
+        helper.make_node(
+            "Conv", ["fc2_relu", const("fc3_w", f.fc3_w), const("fc3_b", f.fc3_b)], ["fc3"], group=f.k
+        ),
+        helper.make_node(
+            "Reshape", ["fc3", const("members", np.array([-1, f.k, f.width], i64))], ["per_member"]
+        ),
+        helper.make_node(
+            "Slice",
+            [
+                "per_member",
+                const("lo", np.array([0], i64)),
+                const("mid", np.array([m], i64)),
+                const("ax", np.array([2], i64)),
+            ],
+            ["means"],
+        ),
+        helper.make_node(
+            "Slice",
+            ["per_member", "mid", const("hi", np.array([f.width], i64)), "ax"],
+            ["log_vars"],
+        ),
+        helper.make_node("ReduceMean", ["means"], ["mu_keep"], axes=[1], keepdims=1),
+        helper.make_node("ReduceMean", ["means"], ["mu"], axes=[1], keepdims=0),
+        helper.make_node("Sub", ["means", "mu_keep"], ["spread"]),
+        helper.make_node("Mul", ["spread", "spread"], ["spread2"]),
+        helper.make_node("ReduceMean", ["spread2"], ["var_of_means"], axes=[1], keepdims=0),
+        helper.make_node("Exp", ["log_vars"], ["vars"]),
+        helper.make_node("ReduceMean", ["vars"], ["mean_var"], axes=[1], keepdims=0),
+        helper.make_node("Add", ["mean_var", "var_of_means"], ["var"]),
+        helper.make_node("Log", ["var"], ["log_var"]),
+        helper.make_node("Concat", ["mu", "log_var"], [output_name], axis=1),
+    ]
+
+
+def split(model: Model) -> tuple[StreamingPrefix, StreamingClose, int]:
     """The prefix and close modules of ``model`` (eval mode) and their number of states."""
     fused = FusedEnsemble(model.eval()).eval()
     return StreamingPrefix(fused).eval(), StreamingClose(fused).eval(), len(fused.plan) + 1

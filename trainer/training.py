@@ -45,7 +45,7 @@ class Pool:
 
     windows: torch.Tensor  # [M, K, 6, T] float32
     healthy: torch.Tensor  # [M, K] bool
-    labels: torch.Tensor  # [M] float32
+    labels: torch.Tensor  # [M] float32 ([M, 3] for displacement)
 
 
 def restrict(flights: Sequence[FlightWindows], imu_ids: tuple[int, ...] | None) -> list[FlightWindows]:
@@ -60,7 +60,8 @@ def make_pool(flights: Sequence[FlightWindows], task: str, epochs_only: bool = F
     k_max = max(len(f.imu_ids) for f in flights)
     wins, oks, ys = [], [], []
     for f in flights:
-        keep = np.isfinite(f.labels[task]) & f.healthy.any(axis=1)
+        label = f.labels[task]
+        keep = np.isfinite(label).reshape(len(label), -1).all(axis=1) & f.healthy.any(axis=1)
         if epochs_only:
             keep &= f.epoch_mask
         w = f.windows[keep]
@@ -81,9 +82,14 @@ def make_pool(flights: Sequence[FlightWindows], task: str, epochs_only: bool = F
 
 def normalization(pool: Pool) -> tuple[torch.Tensor, torch.Tensor, float, float]:
     """Per-channel mean/std over every healthy single-IMU window sample; target mean/std."""
+    return (*input_statistics(pool), float(pool.labels.mean()), float(pool.labels.std()))
+
+
+def input_statistics(pool: Pool) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-channel mean and std over every healthy single-IMU window sample."""
     w = pool.windows[pool.healthy]  # [n, 6, T]
     x = w.permute(1, 0, 2).reshape(w.shape[1], -1).double()
-    return x.mean(1).float(), x.std(1).float(), float(pool.labels.mean()), float(pool.labels.std())
+    return x.mean(1).float(), x.std(1).float()
 
 
 def subset_mask(healthy: torch.Tensor, augment: str, gen: torch.Generator) -> torch.Tensor:

@@ -13,7 +13,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 from runtime.core.errors import QuadnetError
-from runtime.core.manifest import FIX, MANIFEST, ModelEntry
+from runtime.core.labels import DISPLACEMENT, DISPLACEMENT_FRAME
+from runtime.core.manifest import DISPLACEMENT_COLUMNS, FIX, MANIFEST, ModelEntry
 
 PREFIX = "quadnet."
 VERSION = "1"
@@ -23,17 +24,25 @@ NORMALIZATION = (
     "inside the graph (per-channel mean and std of the training windows): feed raw SI units, "
     "the output is in metres"
 )
+DISPLACEMENT_NORMALIZATION = (
+    "inside the graph (per-channel mean and std of the training windows, per-axis target mean and std): "
+    "feed raw SI units, the outputs are in metres and ln(m^2)"
+)
 FRAME = {
     "distance": "input: each IMU's own sensor axes (specific force and angular rate as measured); "
     "output: the distance flown in the horizontal plane over the window, m",
     "height": "input: each IMU's own sensor axes (specific force and angular rate as measured); "
     "output: the height change over the window, m, up positive",
+    DISPLACEMENT: "input: each IMU's own sensor axes (specific force and angular rate as measured); "
+    f"output: {DISPLACEMENT_FRAME}; then each axis' log-variance, ln(m^2)",
 }
 
 
 def _io(entry: ModelEntry, role: str) -> tuple[str, str]:
     c, t = len(entry.channels), entry.window_samples
     out = f"{entry.output_name} float32 [N], m"
+    if entry.task == DISPLACEMENT:
+        out = f"{entry.output_name} float32 [N, {entry.width}]: {', '.join(DISPLACEMENT_COLUMNS)}"
     pair = entry.streaming
     if role == "model":
         return f"{entry.input_name} float32 [N, {c}, {t}]", out
@@ -75,7 +84,7 @@ def metadata(entry: ModelEntry, role: str) -> dict[str, str]:
         "window_samples": str(int(entry.window_samples)),
         "channels": ",".join(entry.channels),
         "units": ",".join(entry.units),
-        "normalization": NORMALIZATION,
+        "normalization": DISPLACEMENT_NORMALIZATION if entry.task == DISPLACEMENT else NORMALIZATION,
         "inputs": inputs,
         "outputs": outputs,
         "command": entry.command,
@@ -92,7 +101,8 @@ def doc_string(entry: ModelEntry, role: str) -> str:
         f"QuadNet-MIMU {entry.trajectory} {entry.task} {what} ({entry.precision}, {entry.config or '?'} "
         f"config), {MANIFEST} entry {entry.name!r}. Window: {entry.window_samples} samples at "
         f"{entry.sample_rate_hz:g} Hz of {m[PREFIX + 'channels']} in {m[PREFIX + 'units']}; "
-        f"normalization {NORMALIZATION}. {FRAME[entry.task]}. Inputs: {m[PREFIX + 'inputs']}; outputs: "
+        f"normalization {m[PREFIX + 'normalization']}. {FRAME[entry.task]}. Inputs: {m[PREFIX + 'inputs']}; "
+        "outputs: "
         f"{m[PREFIX + 'outputs']}. Made by `{entry.command or '?'}` at commit {entry.commit or '?'}. "
         f"Every fact is also in metadata_props ({PREFIX}*)."
     )

@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from runtime.core.flight import ImuArrays
+
 GRAVITY_MPS2 = 9.80665
 
 
@@ -91,6 +93,19 @@ def yaw_sums(yaw_deg: np.ndarray) -> YawSums:
         return YawSums(0.0, 0.0, 0, math.nan)
     a = np.radians(-y)
     return YawSums(float(np.sin(a).sum()), float(np.cos(a).sum()), int(y.size), float(y[0]))
+
+
+def imu_yaw_deg(imu: ImuArrays) -> np.ndarray:
+    """Each sample's ENU yaw (deg) as the runtime's decoder reads it (``runtime.edge.codec``): the Euler
+    angles' where the sample carries them, else its quaternion's, else NaN."""
+    yaw = np.full(len(imu), np.nan)
+    if imu.quat is not None:
+        w, x, y, z = (np.asarray(imu.quat, np.float64)[:, i] for i in range(4))
+        yaw = np.degrees(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+    if imu.euler_deg is not None:
+        euler = np.asarray(imu.euler_deg, np.float64)
+        yaw = np.where(np.all(np.isfinite(euler), axis=1), euler[:, 2], yaw)
+    return yaw
 
 
 def _mean_deg(s: float, c: float, n: int) -> float:

@@ -23,14 +23,31 @@ from typing import Any
 import numpy as np
 
 from runtime.core.errors import QuadnetError
+from runtime.core.labels import DISPLACEMENT, DISPLACEMENT_FRAME
 from runtime.core.windows import CHANNEL_UNITS, CHANNELS, WindowSpec
 
 MANIFEST = "manifest.json"
-TASKS = ("distance", "height")
-TRAJECTORIES = ("horizontal", "vertical")
+SCALAR_TASKS = ("distance", "height")
+TASKS = (*SCALAR_TASKS, DISPLACEMENT)
+TRAJECTORIES = ("horizontal", "vertical")  # the flight types; a scalar model is trained for one of them
+ANY_TRAJECTORY = "any"  # a displacement model trained on every flight type
+ENTRY_TRAJECTORIES = (*TRAJECTORIES, ANY_TRAJECTORY)
 PRECISIONS = ("float32", "int8")
 INPUT_NAME = "imu"
 OUTPUT_NAME = "delta"
+# A displacement model's output [N, 6]: the epoch's displacement in the label frame (DISPLACEMENT_FRAME)
+# and the log-variance of each axis (an ensemble's: its mixture's, mean of the variances + variance of the
+# means).
+DISPLACEMENT_OUTPUT = "displacement"
+DISPLACEMENT_COLUMNS = (
+    "forward_m",
+    "left_m",
+    "up_m",
+    "log_var_forward_m2",
+    "log_var_left_m2",
+    "log_var_up_m2",
+)
+DISPLACEMENT_UNITS = "m (forward, left, up), ln(m^2) (their log-variances)"
 FIX = "re-run `trainer export` to rebuild models/"
 # Two graphs of the same model agree when every output is within RTOL relative (ATOL_M absolute near zero):
 # ONNX against torch at export, a streaming pair against its whole model at export and at load (measured:
@@ -108,6 +125,11 @@ class ModelEntry:
     commit: str = ""
 
     @property
+    def width(self) -> int:
+        """Output values per window: 1 (a scalar task), 6 (displacement)."""
+        return len(DISPLACEMENT_COLUMNS) if self.task == DISPLACEMENT else 1
+
+    @property
     def spec(self) -> WindowSpec:
         return WindowSpec(sample_rate_hz=self.sample_rate_hz, window_samples=self.window_samples)
 
@@ -132,18 +154,31 @@ class ModelEntry:
                 "shape": ["N", len(self.channels), int(self.window_samples)],
                 "dtype": "float32",
             },
-            "output": {"name": self.output_name, "shape": ["N"], "dtype": "float32", "units": "m"},
+            "output": self._output_json(),
             "split": self.split,
             "metrics": self.metrics,
             "sha256": self.model.sha256,
             "command": self.command,
             "config": self.config,
         }
+        if self.task == DISPLACEMENT:
+            out["frame"] = DISPLACEMENT_FRAME
         if self.commit:
             out["commit"] = self.commit
         if self.streaming is not None:
             out["streaming"] = self.streaming.to_json()
         return out
+
+    def _output_json(self) -> dict[str, Any]:
+        if self.task != DISPLACEMENT:
+            return {"name": self.output_name, "shape": ["N"], "dtype": "float32", "units": "m"}
+        return {
+            "name": self.output_name,
+            "shape": ["N", self.width],
+            "dtype": "float32",
+            "units": DISPLACEMENT_UNITS,
+            "columns": list(DISPLACEMENT_COLUMNS),
+        }
 
     @classmethod
     def from_json(cls, item: Any, where: str) -> ModelEntry:
@@ -156,11 +191,13 @@ class ModelEntry:
             raise _fail(f"{where} lacks {', '.join(missing)}; {FIX}")
         where = f"{where.rsplit(' entry ', 1)[0]} model {item['name']!r}"
         task, trajectory, precision = item["task"], item["trajectory"], item["precision"]
-        if task not in TASKS or trajectory not in TRAJECTORIES or precision not in PRECISIONS:
+        if task not in TASKS or trajectory not in ENTRY_TRAJECTORIES or precision not in PRECISIONS:
             raise _fail(
                 f"{where}: task/trajectory/precision {task}/{trajectory}/{precision} not one of "
-                f"{TASKS}/{TRAJECTORIES}/{PRECISIONS}; {FIX}"
+                f"{TASKS}/{ENTRY_TRAJECTORIES}/{PRECISIONS}; {FIX}"
             )
+        if trajectory == ANY_TRAJECTORY and task != DISPLACEMENT:
+            raise _fail(f"{where}: a {task} model is trained for one trajectory, not {trajectory!r}; {FIX}")
         try:
             rate, window = float(item["sample_rate_hz"]), int(item["window"])
             channels = tuple(str(c) for c in item["channels"])
@@ -180,7 +217,9 @@ class ModelEntry:
                 f"{where}: input shape {in_shape} {in_dtype} is not [N, {len(CHANNELS)}, {window}] float32; "
                 f"{FIX}"
             )
-        if len(out_shape) != 1 or out_dtype != "float32":
+        if task == DISPLACEMENT:
+            _check_displacement_output(where, item, out_shape, out_dtype)
+        elif len(out_shape) != 1 or out_dtype != "float32":
             raise _fail(f"{where}: output shape {out_shape} {out_dtype} is not [N] float32; {FIX}")
         try:
             WindowSpec(sample_rate_hz=rate, window_samples=window)
@@ -204,6 +243,22 @@ class ModelEntry:
             config=str(item.get("config", "")),
             streaming=_streaming(where, item.get("streaming")),
             commit=str(item.get("commit", "")),
+        )
+
+
+def _check_displacement_output(where: str, item: dict, shape: list, dtype: str) -> None:
+    """A displacement entry's output is [N, 6] float32 with the runtime's columns, in the runtime's frame
+    (a model trained in another frame would be rotated back wrong)."""
+    width = len(DISPLACEMENT_COLUMNS)
+    if len(shape) != 2 or shape[1] != width or dtype != "float32":
+        raise _fail(f"{where}: output shape {shape} {dtype} is not [N, {width}] float32; {FIX}")
+    columns = tuple(item["output"].get("columns", ()))
+    if columns != DISPLACEMENT_COLUMNS:
+        raise _fail(f"{where}: output columns {list(columns)} are not {list(DISPLACEMENT_COLUMNS)}; {FIX}")
+    if item.get("frame") != DISPLACEMENT_FRAME:
+        raise _fail(
+            f"{where}: its frame {item.get('frame')!r} is not the runtime's label frame "
+            f"({DISPLACEMENT_FRAME}); {FIX}"
         )
 
 

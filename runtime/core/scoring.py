@@ -17,8 +17,9 @@ import numpy as np
 
 from runtime.core.errors import QuadnetError
 from runtime.core.flight import FlightLog
-from runtime.core.labels import labels_at
+from runtime.core.labels import displacement_labels, labels_at
 from runtime.core.timebase import truth_times_s
+from runtime.core.windows import DEFAULT_WINDOW, WindowSpec
 
 
 @dataclass(frozen=True)
@@ -76,9 +77,19 @@ class Track:
     north_m: np.ndarray  # the position at the epoch's end, NED from the start
     east_m: np.ndarray
     down_m: np.ndarray
+    # The displacement path ([n, 3] each, NaN on the scalar path): the epoch's vector (forward, left, up)
+    # and its 1-sigma, the position's 1-sigma (north, east, down) and planar covariance (nn, ne, ee).
+    vector_m: np.ndarray | None = None
+    vector_sigma_m: np.ndarray | None = None
+    position_sigma_m: np.ndarray | None = None
+    position_cov_ne_m2: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.start_s.size)
+
+    @property
+    def has_vector(self) -> bool:
+        return self.vector_m is not None and bool(np.all(np.isfinite(self.vector_m)))
 
 
 @dataclass(frozen=True)
@@ -97,6 +108,12 @@ class Summary:
     final_error_pct: float | None  # final planar error / distance flown
     dropped: dict[str, int] = field(default_factory=dict)
     latency_ms: tuple[float, ...] = ()  # published - window_end, per epoch, where measured
+    # The displacement path's uncertainty against the truth: the share of labelled epochs whose error is
+    # within 1 sigma (forward, left, up, in the label frame), the final position's 1-sigma (north, east,
+    # down) and its planar error in sigmas (Mahalanobis; inside the 68% ellipse when <= 1.51).
+    within_1sigma: tuple[float, float, float] | None = None
+    final_sigma_m: tuple[float, float, float] | None = None
+    final_error_sigmas: float | None = None
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -109,7 +126,10 @@ def evaluate(
     dropped: Mapping[str, int] | None = None,
     has_height: bool = False,
     latency_ms: Sequence[float] = (),
+    spec: WindowSpec = DEFAULT_WINDOW,
 ) -> Summary:
+    """The run's figures against the flight's truth (``spec``: the models' window, for the displacement
+    path's labels; its window_s is ``window_s``)."""
     if len(track) == 0:
         raise QuadnetError(f"{flight.path}: no estimate to evaluate")
     if flight.truth is None or len(flight.truth) == 0:
@@ -149,6 +169,13 @@ def evaluate(
         np.sum(np.hypot(np.diff(np.interp(t_path, tt, north)), np.diff(np.interp(t_path, tt, east))))
     )
     final = float(err[-1])
+    uncertainty = {}
+    if track.has_vector:
+        final_error = (
+            track.north_m[-1] - np.interp(end[-1], tt, north),
+            track.east_m[-1] - np.interp(end[-1], tt, east),
+        )
+        uncertainty = _calibration(track, flight, spec, final_error)
     return Summary(
         flight=flight.name,
         epochs=len(track),
@@ -162,7 +189,31 @@ def evaluate(
         final_error_pct=100.0 * final / flown if flown > 0 else float("nan"),
         dropped=dict(dropped or {}),
         latency_ms=tuple(latency_ms),
+        **uncertainty,
     )
+
+
+def _calibration(track: Track, flight: FlightLog, spec: WindowSpec, final_error: tuple[float, float]) -> dict:
+    """The displacement path's uncertainty on this flight: epochs within 1 sigma per axis (labels in the
+    label frame, ``runtime.core.labels.displacement_labels``), the final position's sigma and its planar
+    error in sigmas."""
+    assert track.vector_m is not None and track.vector_sigma_m is not None
+    assert track.position_sigma_m is not None and track.position_cov_ne_m2 is not None
+    labels = displacement_labels(flight, track.start_s, spec=spec).values
+    err = np.abs(track.vector_m - labels)
+    ok = np.all(np.isfinite(err), axis=1)
+    within = (
+        tuple(float(v) for v in np.mean(err[ok] <= track.vector_sigma_m[ok], axis=0)) if ok.any() else None
+    )
+    nn, ne, ee = track.position_cov_ne_m2[-1]
+    e = np.array(final_error)
+    cov = np.array([[nn, ne], [ne, ee]])
+    sigmas = float(np.sqrt(e @ np.linalg.solve(cov, e))) if np.linalg.det(cov) > 0 else float("nan")
+    return {
+        "within_1sigma": within,
+        "final_sigma_m": tuple(float(v) for v in track.position_sigma_m[-1]),
+        "final_error_sigmas": sigmas,
+    }
 
 
 def format_summary(s: Summary) -> str:
@@ -181,6 +232,18 @@ def format_summary(s: Summary) -> str:
             f"  RMS position error        {s.rms_error_m:8.2f} m",
             f"  final down error          {s.final_down_error_m:8.2f} m",
         ]
+        if s.within_1sigma is not None:
+            f, left, up = (100.0 * v for v in s.within_1sigma)
+            lines.append(
+                f"  epochs within 1 sigma     forward {f:.0f}%, left {left:.0f}%, up {up:.0f}% "
+                f"({s.labelled_epochs} epochs; calibrated: 68%)"
+            )
+        if s.final_sigma_m is not None:
+            n, e, d = s.final_sigma_m
+            lines.append(
+                f"  final position 1-sigma    N {n:.2f} m, E {e:.2f} m, D {d:.2f} m "
+                f"(the final planar error is {s.final_error_sigmas:.2f} sigma)"
+            )
     if s.latency_ms:
         lat = np.asarray(s.latency_ms)
         lines.append(

@@ -119,6 +119,26 @@ def epoch_outputs(outputs: np.ndarray, rows: Sequence[int]) -> np.ndarray:
     return np.stack([out[a:b].mean(0) for a, b in pairwise(bounds)])
 
 
+def mixture(means: np.ndarray, log_vars: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The Gaussian mixture of equally weighted predictions along ``axis`` (an ensemble's members, ARA's
+    IMUs): its mean (the mean of the means) and log-variance (of the mean of the variances plus the
+    variance of the means)."""
+    mu = np.mean(means, axis=axis)
+    var = np.mean(np.exp(log_vars), axis=axis) + np.mean((means - np.expand_dims(mu, axis)) ** 2, axis=axis)
+    return mu, np.log(var)
+
+
+def epoch_mixtures(outputs: np.ndarray, rows: Sequence[int]) -> np.ndarray:
+    """``epoch_outputs`` for a displacement model's [sum(rows), 2m] outputs (m means, then their
+    log-variances): each epoch's rows combined as a ``mixture``. -> [len(rows), 2m] float64."""
+    out = np.asarray(outputs, np.float64)
+    if all(n == 1 for n in rows):
+        return out
+    m = out.shape[1] // 2
+    bounds = np.cumsum([0, *rows])
+    return np.stack([np.concatenate(mixture(out[a:b, :m], out[a:b, m:])) for a, b in pairwise(bounds)])
+
+
 def channel_values(imu: ImuArrays) -> np.ndarray:
     """[n, 6] float64 in ``CHANNELS`` order (acc m/s^2, gyr deg/s)."""
     return np.concatenate([np.asarray(imu.acc, np.float64), np.asarray(imu.gyr, np.float64)], axis=1)

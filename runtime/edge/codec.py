@@ -182,7 +182,7 @@ class Decoder:
 
 
 def to_message(estimate: Estimate, published_ns: int) -> PositionEstimate:
-    return PositionEstimate(
+    msg = PositionEstimate(
         drone_id=estimate.drone_id,
         epoch=estimate.epoch,
         window_end_ns=estimate.window_end_ns,
@@ -198,4 +198,14 @@ def to_message(estimate: Estimate, published_ns: int) -> PositionEstimate:
         degraded=estimate.degraded,
         status=estimate.status,
         epoch_start_s=estimate.epoch_start_s,
+        model=estimate.model,
     )
+    if math.isfinite(estimate.delta_forward_m):  # the displacement path
+        msg.delta_forward_m = estimate.delta_forward_m
+        msg.delta_left_m = estimate.delta_left_m
+        msg.delta_up_m = estimate.delta_up_m
+        sx, sy, sz = estimate.delta_sigma_m
+        msg.delta_sigma_m.x, msg.delta_sigma_m.y, msg.delta_sigma_m.z = sx, sy, sz
+        px, py, pz = estimate.position_sigma_m
+        msg.position_sigma_m.x, msg.position_sigma_m.y, msg.position_sigma_m.z = px, py, pz
+    return msg

@@ -135,7 +135,7 @@ class Fleet:
                 return None
             settings = replace(self.settings, drone_id=drone_id)
             spec, counters = self.models.spec, Counters()
-            navigator = Navigator(settings, spec, counters)
+            navigator = Navigator(settings, spec, counters, self.models)
             tracker = Tracker(
                 settings,
                 spec,

@@ -1,252 +1,79 @@
-"""The inference stage: the runtime's only caller of onnxruntime.
+"""The inference stage: which models run (``load_models``) and running them on the trackers' output.
 
-``load_models`` builds the sessions of one trajectory's models from ``models/manifest.json``
-(``runtime.core.manifest``: every file sha256-checked, its bytes kept) and checks each graph against its
-entry before anything subscribes; a float32 entry's streaming pair is checked against its whole model on
-fixed windows (a swapped or foreign pair fails here, not in flight). ``Inference.run`` takes the
-trackers' output of a batch (``runtime.edge.tracker``), all drones together: the prefix graphs on the
-epochs' heads, then one call per model and kind for every closed epoch (the close graphs for the epochs
-whose head ran, the whole graphs for the others), and returns each epoch's outputs.
+``load_models`` picks one path's models from ``models/manifest.json`` (``runtime.core.manifest``: every file
+sha256-checked, its bytes kept; sessions built and checked by ``runtime.edge.sessions``):
+
+- displacement (the default when the manifest has one): the displacement model, one for every trajectory
+  ("any") unless the manifest has one for the flight's own trajectory; on a vertical flight also the
+  vertical height model, whose height change is the up axis (better on climbs than the vector's own);
+- distance (``--model distance``): the paper's scalar models of the flight's trajectory, the distance model
+  and, for vertical flights, the height model.
+
+``Inference.run`` takes the trackers' output of a batch (``runtime.edge.tracker``), all drones together: the
+prefix graphs on the epochs' heads, then one call per model and kind for every closed epoch (the close
+graphs for the epochs whose head ran, the whole graphs for the others), and returns each epoch's outputs:
+a float per scalar task and, on the displacement path, the displacement model's 6 values (forward, left,
+up, their log-variances; under ARA the mixture of the IMUs' outputs).
 
 onnxruntime gives each row the same output whatever the batch (checked in the tests), so batching drones
-changes no number. Every file carries its manifest entry's contract in its metadata
-(``runtime.core.contract``), compared with the manifest when its session is built.
+changes no number.
 """
 
 from __future__ import annotations
 
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from runtime.core import contract
 from runtime.core.errors import QuadnetError
+from runtime.core.labels import DISPLACEMENT
 from runtime.core.manifest import (
+    ANY_TRAJECTORY,
     FIX,
     MANIFEST,
     PRECISIONS,
-    RTOL,
-    TASKS,
+    SCALAR_TASKS,
     TRAJECTORIES,
     ModelEntry,
-    max_relative_error,
     read_manifest,
 )
-from runtime.core.windows import CHANNELS, WindowSpec, epoch_outputs
+from runtime.core.windows import WindowSpec, epoch_mixtures, epoch_outputs
+from runtime.edge.sessions import MAX_IR, ORT_MAX_IR, ORT_MINIMUM, OnnxModel, onnx_session
+from runtime.edge.settings import MODELS as MODEL_CHOICES
 from runtime.edge.tracker import ClosedEpoch, EpochHead
 
-# The newest ONNX IR version each onnxruntime release loads (measured: a model saved at IR 7..14 loaded by
-# each release, /work/notes/ecosystem.md section 5). ``ORT_MINIMUM`` is pyproject's ``onnxruntime>=`` (a test
-# checks that they agree, and that every shipped file is at most ``MAX_IR``); the trainer writes no newer IR.
-ORT_MAX_IR = {"1.20": 10, "1.21": 10, "1.22": 10, "1.23": 11, "1.24": 13, "1.32": 14}
-ORT_MINIMUM = "1.20"
-MAX_IR = ORT_MAX_IR[ORT_MINIMUM]
-_IR_REFUSED = re.compile(r"Unsupported model IR version: (\d+), max supported IR version: (\d+)")
-
-
-def _load_error(name: str, exc: Exception) -> QuadnetError:
-    """onnxruntime's refusal as one line that names the real cause: an IR version newer than this
-    onnxruntime loads is fixed by another onnxruntime, not by exporting again."""
-    import onnxruntime as ort
-
-    ir = _IR_REFUSED.search(str(exc))
-    if ir is None:
-        return QuadnetError(f"{name}: onnxruntime cannot load it ({type(exc).__name__}); {FIX}")
-    need, have = int(ir.group(1)), int(ir.group(2))
-    loads = [v for v, top in ORT_MAX_IR.items() if top >= need]
-    fix = f"upgrade onnxruntime (>= {loads[0]} loads IR {need})" if loads else "upgrade onnxruntime"
-    return QuadnetError(
-        f"{name}: ONNX IR version {need} is newer than this onnxruntime {ort.__version__} loads (at most IR "
-        f"{have}); {fix}, or export the file at IR <= {have}"
-    )
-
-
-def onnx_session(model: bytes | str | Path, threads: int = 1, name: str = "") -> Any:
-    """An onnxruntime CPU session on a model's bytes (or file). One small window a second: a single
-    intra-op thread beats a pool on 2 cores (no wake-up cost) and leaves the other core to Zenoh and the
-    decoder; the trainer's batch evaluations pass more."""
-    import onnxruntime as ort
-    from onnxruntime.capi import onnxruntime_pybind11_state as ort_errors
-
-    if isinstance(model, str | Path):
-        path = Path(model)
-        name = name or str(path)
-        try:
-            model = path.read_bytes()
-        except OSError as exc:
-            raise QuadnetError(f"ONNX model {path} cannot be read ({exc.strerror})") from exc
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    try:
-        return ort.InferenceSession(model, sess_options=opts, providers=["CPUExecutionProvider"])
-    except (
-        RuntimeError,
-        ort_errors.Fail,
-        ort_errors.InvalidGraph,
-        ort_errors.InvalidProtobuf,
-        ort_errors.InvalidArgument,
-        ort_errors.NoModel,
-        ort_errors.NotImplemented,
-        ort_errors.RuntimeException,
-    ) as exc:
-        raise _load_error(name, exc) from exc
-
-
-def _session_of(entry: ModelEntry, role: str, threads: int) -> Any:
-    """The session of ``entry``'s file in ``role`` (model, prefix or close)."""
-    pair = entry.streaming
-    ref = entry.model if role == "model" or pair is None else pair.prefix if role == "prefix" else pair.close
-    assert ref.data is not None, "read_manifest gives every file's bytes"
-    return onnx_session(ref.data, threads, ref.file)
-
-
-def _check_contract(session: Any, entry: ModelEntry, role: str) -> None:
-    """What the file says about itself (its metadata) is what the manifest says about it."""
-    contract.check(session.get_modelmeta().custom_metadata_map, entry, role)
-
-
-def _dim_ok(actual: Any, expected: int | None) -> bool:
-    """A dynamic batch axis is a name (or None) in the graph; a fixed axis must equal ``expected``."""
-    if expected is None:
-        return not isinstance(actual, int) or actual < 0
-    return actual == expected
-
-
-class StreamingModel:
-    """The prefix/close pair of one model: ``prefix`` [N, C, T-1] -> states, ``close`` ([N, C, 1], states)
-    -> [N] metres, equal to the whole graph on the whole window."""
-
-    def __init__(self, entry: ModelEntry, threads: int, whole: Any) -> None:
-        assert entry.streaming is not None
-        self.prefix_session = _session_of(entry, "prefix", threads)
-        self.close_session = _session_of(entry, "close", threads)
-        self._check_graphs(entry)
-        _check_contract(self.prefix_session, entry, "prefix")
-        _check_contract(self.close_session, entry, "close")
-        self._head = self.prefix_session.get_inputs()[0].name
-        inputs = [i.name for i in self.close_session.get_inputs()]
-        self._last, self._states = inputs[0], inputs[1:]
-        self._check_against(entry, whole)
-
-    def _check_graphs(self, entry: ModelEntry) -> None:
-        """The pair's graphs fit each other and the whole model's window (one line naming the file if not)."""
-        pair = entry.streaming
-        assert pair is not None
-        c, t = len(CHANNELS), entry.window_samples
-        p_in, p_out = self.prefix_session.get_inputs(), self.prefix_session.get_outputs()
-        c_in, c_out = self.close_session.get_inputs(), self.close_session.get_outputs()
-        name_p, name_c = pair.prefix.file, pair.close.file
-        if entry.precision != "float32":
-            raise QuadnetError(f"{entry.model.file}: only float32 models carry a streaming pair; {FIX}")
-        tensors = [*p_in, *p_out, *c_in, *c_out]
-        if any(v.type != "tensor(float)" or not _dim_ok(v.shape[0] if v.shape else 1, None) for v in tensors):
-            raise QuadnetError(f"{name_p}/{name_c}: not float32 tensors with a dynamic batch axis; {FIX}")
-        if len(p_in) != 1 or list(p_in[0].shape)[1:] != [c, t - 1] or len(p_out) != pair.states:
-            raise QuadnetError(
-                f"{name_p}: not a prefix graph for [N, {c}, {t}] windows with {pair.states} states; {FIX}"
-            )
-        if (
-            len(c_in) != pair.states + 1
-            or list(c_in[0].shape)[1:] != [c, 1]
-            or [i.name for i in c_in[1:]] != [o.name for o in p_out]
-            or [list(i.shape)[1:2] for i in c_in[1:]] != [list(o.shape)[1:2] for o in p_out]
-            or len(c_out) != 1
-            or len(c_out[0].shape) != 1
-        ):
-            raise QuadnetError(f"{name_c}: not the close graph of {name_p} (inputs/outputs differ); {FIX}")
-
-    def _check_against(self, entry: ModelEntry, whole: Any) -> None:
-        """The pair must give the whole model's outputs: on fixed pseudo-random windows (three of them, so
-        that a graph whose batch axis is not dynamic fails here, not in flight). A pair of another model
-        (same shapes, other weights) fails too."""
-        rng = np.random.default_rng(20261213)
-        x = rng.normal(0.0, 1.0, (3, len(CHANNELS), entry.window_samples)).astype(np.float32)
-        x *= np.array([2, 2, 2, 60, 60, 60], np.float32)[:, None]
-        x[:, 2] += 9.81  # gravity on acc_z: windows like a level flight's
-        try:
-            want = whole.run(None, {entry.input_name: x})[0].reshape(-1)
-            got = self.close(
-                np.ascontiguousarray(x[:, :, -1:]), self.prefix(np.ascontiguousarray(x[:, :, :-1]))
-            )
-        except Exception as exc:  # onnxruntime's own error types: any failure here is the pair's fault
-            raise QuadnetError(
-                f"{entry.model.file}: its streaming pair fails on a batch of 3 windows "
-                f"({type(exc).__name__}); {FIX}"
-            ) from exc
-        if max_relative_error(got, want) > RTOL:
-            raise QuadnetError(
-                f"{entry.model.file}: its streaming pair does not give the model's outputs; {FIX}"
-            )
-
-    def prefix(self, x_head: np.ndarray) -> list[np.ndarray]:
-        return self.prefix_session.run(None, {self._head: x_head})
-
-    def close(self, last: np.ndarray, states: Sequence[np.ndarray]) -> np.ndarray:
-        feed = dict(zip(self._states, states, strict=True))
-        feed[self._last] = last
-        return self.close_session.run(None, feed)[0].reshape(-1)
-
-
-class OnnxModel:
-    """One model: float32 [N, C, T] windows -> float32 [N] metres (and its streaming pair, if any)."""
-
-    def __init__(self, entry: ModelEntry, threads: int, streaming: bool = True) -> None:
-        self.entry = entry
-        self.session = _session_of(entry, "model", threads)
-        self._check_graph()
-        _check_contract(self.session, entry, "model")
-        self._input = entry.input_name
-        self.stream = StreamingModel(entry, threads, self.session) if streaming and entry.streaming else None
-
-    def _check_graph(self) -> None:
-        entry, name = self.entry, self.entry.model.file
-        inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
-        if len(inputs) != 1 or len(outputs) != 1:
-            raise QuadnetError(
-                f"{name}: the graph has {len(inputs)} inputs and {len(outputs)} outputs, not 1 and 1; {FIX}"
-            )
-        i, o = inputs[0], outputs[0]
-        if i.name != entry.input_name or o.name != entry.output_name:
-            raise QuadnetError(
-                f"{name}: graph input/output {i.name!r}/{o.name!r}, the manifest says "
-                f"{entry.input_name!r}/{entry.output_name!r}; {FIX}"
-            )
-        shape = list(i.shape)
-        if len(shape) != 3 or not (
-            _dim_ok(shape[0], None)
-            and _dim_ok(shape[1], len(CHANNELS))
-            and _dim_ok(shape[2], entry.window_samples)
-        ):
-            raise QuadnetError(
-                f"{name}: graph input shape {shape} is not [N, {len(CHANNELS)}, {entry.window_samples}] "
-                f"as the manifest says; {FIX}"
-            )
-        if i.type != "tensor(float)" or o.type != "tensor(float)":
-            raise QuadnetError(f"{name}: graph types {i.type} -> {o.type}, expected float32 tensors; {FIX}")
-        if len(list(o.shape)) != 1:
-            raise QuadnetError(f"{name}: graph output shape {list(o.shape)} is not [N]; {FIX}")
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        return self.session.run(None, {self._input: x})[0].reshape(-1)
+__all__ = [
+    "MAX_IR",
+    "MODEL_CHOICES",
+    "ORT_MAX_IR",
+    "ORT_MINIMUM",
+    "EpochOutput",
+    "Inference",
+    "ModelSet",
+    "OnnxModel",
+    "load_models",
+    "onnx_session",
+]
 
 
 @dataclass(frozen=True)
 class ModelSet:
-    """The models the runtime runs for one trajectory and precision, by task."""
+    """The models the runtime runs for one path, trajectory and precision, by task."""
 
-    trajectory: str
+    trajectory: str  # horizontal | vertical, or "any" (the displacement path on a flight of unknown type)
     precision: str
     spec: WindowSpec
-    models: dict[str, OnnxModel]  # "distance" always, "height" for vertical flights
+    # scalar path: "distance", "height" on vertical flights; displacement path: "displacement", and
+    # "height" (the up axis) on vertical flights
+    models: dict[str, OnnxModel]
     names: tuple[str, ...] = field(default=())
+
+    @property
+    def vector(self) -> bool:
+        """The displacement path (else the scalar one)."""
+        return DISPLACEMENT in self.models
 
     @property
     def streaming(self) -> bool:
@@ -255,61 +82,123 @@ class ModelSet:
 
     @property
     def has_height(self) -> bool:
-        return "height" in self.models
+        """An up axis is estimated: a height model, or the displacement model's own."""
+        return "height" in self.models or self.vector
+
+    @property
+    def up_offset(self) -> bool:
+        """The displacement path on a vertical flight: its up rate is calibrated on the first seconds of
+        truth (a steady climb is hardly visible in 1 s of IMU data)."""
+        return self.vector and self.trajectory == "vertical"
+
+    @property
+    def label(self) -> str:
+        """The manifest names used, as the estimates carry them."""
+        return ",".join(self.names)
+
+
+def _single(found: list[ModelEntry], where: Path, what: str) -> ModelEntry | None:
+    if len(found) > 1:
+        raise QuadnetError(
+            f"{where}: {len(found)} {what} models ({', '.join(e.name for e in found)}); keep one"
+        )
+    return found[0] if found else None
+
+
+def _scalar(entries: list[ModelEntry], task: str, trajectory: str, precision: str, where: Path):
+    found = [e for e in entries if e.task == task and e.trajectory == trajectory and e.precision == precision]
+    return _single(found, where, f"{precision} {trajectory} {task}")
+
+
+def _displacement(
+    entries: list[ModelEntry], trajectory: str | None, precision: str, where: Path
+) -> ModelEntry | None:
+    """The flight's own trajectory's displacement model where the manifest has one, else the "any" one."""
+    for traj in (trajectory, ANY_TRAJECTORY):
+        found = [
+            e for e in entries if e.task == DISPLACEMENT and e.trajectory == traj and e.precision == precision
+        ]
+        entry = _single(found, where, f"{precision} {traj} {DISPLACEMENT}")
+        if entry is not None:
+            return entry
+    return None
 
 
 def load_models(
     models_dir: str | Path,
-    trajectory: str,
+    trajectory: str | None = None,
     precision: str = "float32",
     threads: int = 1,
     streaming: bool = True,
+    model: str | None = None,
 ) -> ModelSet:
-    """The distance model (required) and height model (optional for horizontal, required for vertical) of
-    ``trajectory`` at ``precision``, with the window spec from the manifest."""
-    if trajectory not in TRAJECTORIES:
+    """The models of one path (``model``: displacement or distance; None: displacement when the manifest
+    has one) at ``precision``, for a flight of ``trajectory`` (None: unknown; the scalar path needs it),
+    with the window spec from the manifest."""
+    if trajectory is not None and trajectory not in TRAJECTORIES:
         raise QuadnetError(f"unknown trajectory {trajectory!r}; choose one of {', '.join(TRAJECTORIES)}")
     if precision not in PRECISIONS:
         raise QuadnetError(f"unknown precision {precision!r}; choose one of {', '.join(PRECISIONS)}")
+    if model is not None and model not in MODEL_CHOICES:
+        raise QuadnetError(f"unknown model {model!r}; choose one of {', '.join(MODEL_CHOICES)}")
     entries = read_manifest(models_dir)
     where = Path(models_dir) / MANIFEST
+    hint = " (int8 copies are made by `trainer export --int8`)" if precision == "int8" else ""
+    vector = _displacement(entries, trajectory, precision, where)
     chosen: dict[str, ModelEntry] = {}
-    for task in TASKS:
-        found = [
-            e for e in entries if e.task == task and e.trajectory == trajectory and e.precision == precision
-        ]
-        if len(found) > 1:
+    if model == DISPLACEMENT or (model is None and vector is not None):
+        if vector is None:
             raise QuadnetError(
-                f"{where}: {len(found)} {precision} {trajectory} {task} models "
-                f"({', '.join(e.name for e in found)}); keep one"
+                f"{where} has no {precision} displacement model{hint}; {FIX}, or run the scalar models "
+                "with --model distance"
             )
-        if found:
-            chosen[task] = found[0]
-    if "distance" not in chosen:
-        hint = " (int8 copies are made by `trainer export --int8`)" if precision == "int8" else ""
-        raise QuadnetError(f"{where} has no {precision} distance model for {trajectory} flights{hint}; {FIX}")
-    if trajectory == "vertical" and "height" not in chosen:
-        raise QuadnetError(f"{where} has no {precision} height model for vertical flights; {FIX}")
+        chosen[DISPLACEMENT] = vector
+        height = (
+            _scalar(entries, "height", "vertical", precision, where) if trajectory == "vertical" else None
+        )
+        if height is not None:
+            chosen["height"] = height
+    else:
+        if trajectory is None:
+            raise QuadnetError(
+                "the scalar distance models are trained per trajectory: pass --trajectory "
+                "horizontal|vertical (a replayed log says it in its metadata)"
+            )
+        for task in SCALAR_TASKS:
+            entry = _scalar(entries, task, trajectory, precision, where)
+            if entry is not None:
+                chosen[task] = entry
+        if "distance" not in chosen:
+            raise QuadnetError(
+                f"{where} has no {precision} distance model for {trajectory} flights{hint}; {FIX}"
+            )
+        if trajectory == "vertical" and "height" not in chosen:
+            raise QuadnetError(f"{where} has no {precision} height model for vertical flights; {FIX}")
     specs = {(e.sample_rate_hz, e.window_samples) for e in chosen.values()}
     if len(specs) != 1:
-        raise QuadnetError(f"{where}: the {trajectory} models disagree on rate/window {specs}")
-    models = {task: OnnxModel(entry, threads, streaming) for task, entry in chosen.items()}
+        raise QuadnetError(
+            f"{where}: the models {', '.join(e.name for e in chosen.values())} disagree on "
+            f"rate/window {specs}"
+        )
     return ModelSet(
-        trajectory=trajectory,
+        trajectory=trajectory or ANY_TRAJECTORY,
         precision=precision,
         spec=next(iter(chosen.values())).spec,
-        models=models,
+        models={task: OnnxModel(entry, threads, streaming) for task, entry in chosen.items()},
         names=tuple(e.name for e in chosen.values()),
     )
 
 
 @dataclass(frozen=True)
 class EpochOutput:
-    """One closed epoch's model outputs (metres; 0.0 where it had no input)."""
+    """One closed epoch's model outputs (0.0 where it had no input)."""
 
     epoch: ClosedEpoch
-    outputs: dict[str, float]  # per task
+    outputs: dict[str, float]  # per scalar task, metres
     streamed: bool  # finished by the close graphs (its head ran ahead)
+    # The displacement model's [6] float64: forward, left, up (m), their log-variances (ln m^2); None on
+    # the scalar path.
+    vector: np.ndarray | None = None
 
 
 class Inference:
@@ -332,14 +221,22 @@ class Inference:
         streamed = [c for c in with_input if c.head is not None and c.head.states is not None]
         whole = [c for c in with_input if c.head is None or c.head.states is None]
         values: dict[int, dict[str, float]] = {}
+        vectors: dict[int, np.ndarray] = {}
         for group, run in ((streamed, self._close), (whole, self._whole)):
             if group:
                 per_task = run(group)
+                vector = per_task.pop(DISPLACEMENT, None)
                 for j, c in enumerate(group):
                     values[id(c)] = {task: float(v[j]) for task, v in per_task.items()}
-        zeros = dict.fromkeys(self.models.models, 0.0)
+                    if vector is not None:
+                        vectors[id(c)] = vector[j]
+        zeros = {task: 0.0 for task in self.models.models if task != DISPLACEMENT}
+        no_vector = np.zeros(6) if self.models.vector else None
         streamed_ids = {id(c) for c in streamed}
-        return [EpochOutput(c, values.get(id(c), zeros), id(c) in streamed_ids) for c in closed]
+        return [
+            EpochOutput(c, values.get(id(c), zeros), id(c) in streamed_ids, vectors.get(id(c), no_vector))
+            for c in closed
+        ]
 
     def _heads(self, heads: list[EpochHead]) -> None:
         x = _cat([h.x_head for h in heads])
@@ -356,7 +253,7 @@ class Inference:
     def _whole(self, group: list[ClosedEpoch]) -> dict[str, np.ndarray]:
         x = _cat([c.x for c in group if c.x is not None])
         rows = [len(c.x) for c in group if c.x is not None]
-        return {task: epoch_outputs(model(x), rows) for task, model in self.models.models.items()}
+        return {task: _per_epoch(task, model(x), rows) for task, model in self.models.models.items()}
 
     def _close(self, group: list[ClosedEpoch]) -> dict[str, np.ndarray]:
         last = np.ascontiguousarray(_cat([c.x[:, :, -1:] for c in group if c.x is not None]))
@@ -372,8 +269,13 @@ class Inference:
                 if len(per_epoch) == 1
                 else [np.concatenate(s) for s in zip(*per_epoch, strict=True)]
             )
-            out[task] = epoch_outputs(model.stream.close(last, states), rows)
+            out[task] = _per_epoch(task, model.stream.close(last, states), rows)
         return out
+
+
+def _per_epoch(task: str, outputs: np.ndarray, rows: list[int]) -> np.ndarray:
+    """A batch's outputs per epoch (ARA: the IMUs' mean; for displacement their mixture)."""
+    return epoch_mixtures(outputs, rows) if task == DISPLACEMENT else epoch_outputs(outputs, rows)
 
 
 def _cat(arrays: list[np.ndarray]) -> np.ndarray:

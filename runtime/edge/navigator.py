@@ -2,14 +2,17 @@
 
 The heading is the sensors' own (``runtime.core.heading.SensorHeading`` on each used IMU's yaw sums) or,
 with ``--heading ahrs``, an imufusion AHRS per IMU fed every sample once (the tracker hands them over at
-each close); the position is ``runtime.edge.position.DeadReckoning``, aligned on the truth fixes of the
-first seconds (``add_truth``). Epochs must come in order, as the tracker closes them.
+each close). The position, aligned on the truth fixes of the first seconds (``add_truth``), is on the
+scalar path ``runtime.edge.position.DeadReckoning`` (the epoch's distance along the heading), on the
+displacement path ``runtime.edge.vector_position.VectorDeadReckoning`` (the epoch's vector rotated by the
+heading, its uncertainty propagated). Epochs must come in order, as the tracker closes them.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -20,6 +23,12 @@ from runtime.edge.diagnostics import Counters
 from runtime.edge.position import DeadReckoning
 from runtime.edge.settings import TrackerSettings
 from runtime.edge.tracker import ClosedEpoch
+from runtime.edge.vector_position import VectorDeadReckoning
+
+if TYPE_CHECKING:
+    from runtime.edge.inference import EpochOutput, ModelSet
+
+NAN3 = (math.nan, math.nan, math.nan)
 
 
 @dataclass(frozen=True)
@@ -33,14 +42,24 @@ class Estimate:
     north_m: float
     east_m: float
     down_m: float
-    delta_distance_m: float
-    delta_height_m: float
+    delta_distance_m: float  # the planar distance of the epoch (displacement path: of its vector)
+    delta_height_m: float  # the height change the position moved by (up positive)
     heading_deg: float
     mode: str
     imus_used: tuple[int, ...]
     degraded: bool
     status: str
     valid: bool = True
+    # The displacement path (NaN on the scalar path): the models' epoch output (forward, left, up; up from
+    # the height model where one runs) and its 1-sigma, the position's 1-sigma (north, east, down) and
+    # planar covariance (north-north, north-east, east-east).
+    delta_forward_m: float = math.nan
+    delta_left_m: float = math.nan
+    delta_up_m: float = math.nan
+    delta_sigma_m: tuple[float, float, float] = NAN3
+    position_sigma_m: tuple[float, float, float] = NAN3
+    position_cov_ne_m2: tuple[float, float, float] = NAN3
+    model: str = ""  # the manifest names of the models used
 
 
 def track_of(estimates: list[Estimate]) -> Track:
@@ -50,6 +69,9 @@ def track_of(estimates: list[Estimate]) -> Track:
     def col(name: str) -> np.ndarray:
         return np.array([getattr(e, name) for e in valid], np.float64)
 
+    def cols(name: str) -> np.ndarray:
+        return np.array([getattr(e, name) for e in valid], np.float64).reshape(len(valid), 3)
+
     return Track(
         start_s=col("epoch_start_s"),
         distance_m=col("delta_distance_m"),
@@ -57,16 +79,35 @@ def track_of(estimates: list[Estimate]) -> Track:
         north_m=col("north_m"),
         east_m=col("east_m"),
         down_m=col("down_m"),
+        vector_m=np.stack([col("delta_forward_m"), col("delta_left_m"), col("delta_up_m")], axis=1),
+        vector_sigma_m=cols("delta_sigma_m"),
+        position_sigma_m=cols("position_sigma_m"),
+        position_cov_ne_m2=cols("position_cov_ne_m2"),
     )
 
 
 class Navigator:
-    def __init__(self, settings: TrackerSettings, spec: WindowSpec, counters: Counters | None = None) -> None:
+    def __init__(
+        self,
+        settings: TrackerSettings,
+        spec: WindowSpec,
+        counters: Counters | None = None,
+        models: ModelSet | None = None,
+    ) -> None:
+        """``models``: the path the runtime runs (None: the scalar one, no model names)."""
         self.settings = settings
         self.counters = counters or Counters()
         self._sensor = SensorHeading()
         self._ahrs = AhrsHeading(spec.sample_rate_hz) if settings.heading == "ahrs" else None
-        self._dr = DeadReckoning(settings.truth_alignment_s, spec.window_s)
+        self._model = models.label if models is not None else ""
+        self._vector = models is not None and models.vector
+        if self._vector:
+            assert models is not None
+            self._dr: DeadReckoning = VectorDeadReckoning(
+                settings.truth_alignment_s, spec.window_s, settings.vector, models.up_offset
+            )
+        else:
+            self._dr = DeadReckoning(settings.truth_alignment_s, spec.window_s)
         self._max_epoch_m = settings.limits.max_epoch_m
 
     def add_truth(self, t_s: float, north_m: float, east_m: float, down_m: float) -> None:
@@ -86,40 +127,35 @@ class Navigator:
                 yaw_by_imu[imu_id] = yaw[span.t_s >= c.start_s]
         return self._ahrs.epoch(yaw_by_imu)
 
-    def finish(self, c: ClosedEpoch, distance_m: float, height_m: float, streamed: bool = False) -> Estimate:
-        """The epoch's heading and dead-reckoning step, given the model outputs."""
-        problems = list(c.problems)
+    def finish_epoch(self, r: EpochOutput) -> Estimate:
+        """The estimate of one epoch's model outputs (``runtime.edge.inference``), on the models' path."""
+        if r.vector is None:
+            return self.finish(r.epoch, r.outputs["distance"], r.outputs.get("height", 0.0), r.streamed)
+        return self.finish_vector(r.epoch, r.vector, r.outputs.get("height"), r.streamed)
+
+    def _no_estimate(self, c: ClosedEpoch, problems: list[str]) -> Estimate:
+        self.counters.epochs_without_imu += 1
         dr = self._dr
-        lim = self._max_epoch_m
-        if c.ids and not (-lim <= distance_m <= lim and -lim <= height_m <= lim):
-            # Checked inputs cannot give this: a model fault must not move the position.
-            problems.append(f"model output out of range ({distance_m:.3g} m, {height_m:.3g} m)")
-            c = replace(c, ids=())
-        if not c.ids:
-            self.counters.epochs_without_imu += 1
-            return Estimate(
-                drone_id=c.drone_id,
-                epoch=c.epoch,
-                epoch_start_s=c.start_s,
-                window_end_ns=0,
-                north_m=dr.north_m,
-                east_m=dr.east_m,
-                down_m=dr.down_m,
-                delta_distance_m=0.0,
-                delta_height_m=0.0,
-                heading_deg=math.nan,
-                mode=self.settings.mode,
-                imus_used=(),
-                degraded=True,
-                status="no estimate: no IMU covered the epoch (" + "; ".join(problems) + ")",
-                valid=False,
-            )
-        rel = self._relative_heading(c)
-        if not math.isfinite(rel):
-            problems.append("no orientation: heading held")
-        step = dr.step(c.start_s, distance_m, height_m, rel, self._sensor.reference_deg)
-        if step.status != "aligned":
-            problems.append(step.status)
+        return Estimate(
+            drone_id=c.drone_id,
+            epoch=c.epoch,
+            epoch_start_s=c.start_s,
+            window_end_ns=0,
+            north_m=dr.north_m,
+            east_m=dr.east_m,
+            down_m=dr.down_m,
+            delta_distance_m=0.0,
+            delta_height_m=0.0,
+            heading_deg=math.nan,
+            mode=self.settings.mode,
+            imus_used=(),
+            degraded=True,
+            status="no estimate: no IMU covered the epoch (" + "; ".join(problems) + ")",
+            valid=False,
+            model=self._model,
+        )
+
+    def _estimate(self, c: ClosedEpoch, problems: list[str], streamed: bool, **values: object) -> Estimate:
         self.counters.estimates += 1
         self.counters.streamed_epochs += int(streamed)
         return Estimate(
@@ -127,14 +163,86 @@ class Navigator:
             epoch=c.epoch,
             epoch_start_s=c.start_s,
             window_end_ns=c.window_end_ns,
+            mode=self.settings.mode,
+            imus_used=c.ids,
+            degraded=c.degraded,
+            status="; ".join(problems) if problems else "ok",
+            model=self._model,
+            **values,  # type: ignore[arg-type]
+        )
+
+    def finish(self, c: ClosedEpoch, distance_m: float, height_m: float, streamed: bool = False) -> Estimate:
+        """The epoch's heading and dead-reckoning step, given the scalar models' outputs."""
+        problems = list(c.problems)
+        lim = self._max_epoch_m
+        if c.ids and not (-lim <= distance_m <= lim and -lim <= height_m <= lim):
+            # Checked inputs cannot give this: a model fault must not move the position.
+            problems.append(f"model output out of range ({distance_m:.3g} m, {height_m:.3g} m)")
+            c = replace(c, ids=())
+        if not c.ids:
+            return self._no_estimate(c, problems)
+        rel = self._relative_heading(c)
+        if not math.isfinite(rel):
+            problems.append("no orientation: heading held")
+        step = self._dr.step(c.start_s, distance_m, height_m, rel, self._sensor.reference_deg)
+        if step.status != "aligned":
+            problems.append(step.status)
+        return self._estimate(
+            c,
+            problems,
+            streamed,
             north_m=step.north_m,
             east_m=step.east_m,
             down_m=step.down_m,
             delta_distance_m=distance_m,
             delta_height_m=height_m,
             heading_deg=wrap_deg(step.heading_deg),
-            mode=self.settings.mode,
-            imus_used=c.ids,
-            degraded=c.degraded,
-            status="; ".join(problems) if problems else "ok",
+        )
+
+    def finish_vector(
+        self, c: ClosedEpoch, vector: np.ndarray, height_m: float | None = None, streamed: bool = False
+    ) -> Estimate:
+        """The epoch's heading and dead-reckoning step, given the displacement model's 6 outputs (and the
+        height model's output, the up axis on vertical flights)."""
+        assert isinstance(self._dr, VectorDeadReckoning), "a navigator of the scalar path"
+        forward, left, up, *log_var = (float(v) for v in vector)
+        if height_m is not None:
+            up = float(height_m)
+        problems = list(c.problems)
+        lim = self._max_epoch_m
+        sigma = tuple(math.exp(0.5 * v) if -60.0 < v < 60.0 else math.nan for v in log_var)
+        if c.ids and not (
+            all(-lim <= v <= lim for v in (forward, left, up)) and all(0 < s < lim for s in sigma)
+        ):
+            problems.append(
+                f"model output out of range ({forward:.3g}, {left:.3g}, {up:.3g} m, sigma "
+                + ", ".join(f"{s:.3g}" for s in sigma)
+                + " m)"
+            )
+            c = replace(c, ids=())
+        if not c.ids:
+            return self._no_estimate(c, problems)
+        rel = self._relative_heading(c)
+        if not math.isfinite(rel):
+            problems.append("no orientation: heading held")
+        variances = (sigma[0] ** 2, sigma[1] ** 2, sigma[2] ** 2)
+        step = self._dr.step_vector(c.start_s, forward, left, up, variances, rel, self._sensor.reference_deg)
+        if step.status != "aligned":
+            problems.append(step.status)
+        return self._estimate(
+            c,
+            problems,
+            streamed,
+            north_m=step.north_m,
+            east_m=step.east_m,
+            down_m=step.down_m,
+            delta_distance_m=math.hypot(forward, left),
+            delta_height_m=step.up_m,
+            heading_deg=step.heading_deg,
+            delta_forward_m=forward,
+            delta_left_m=left,
+            delta_up_m=up,
+            delta_sigma_m=sigma,
+            position_sigma_m=step.sigma_m,
+            position_cov_ne_m2=step.cov_ne_m2,
         )

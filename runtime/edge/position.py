@@ -44,19 +44,22 @@ class Step:
 
 
 class DeadReckoning:
+    """The scalar path: each epoch's distance along its heading."""
+
     def __init__(self, alignment_s: float, window_s: float) -> None:
         self.alignment_s = alignment_s
         self.window_s = window_s
         self._truth: list[tuple[float, float, float, float]] = []  # (IMU time s, north, east, down)
         self._collecting = True
-        self._align_epochs: list[tuple[float, float]] = []  # (start_s, relative heading deg)
+        # (start_s, the epoch's step inputs) of the epochs inside the alignment window
+        self._align_epochs: list[tuple[float, tuple]] = []
         self._started = False
         self._aligned = False
         self._state = "aligning"
         self._heading_offset_deg = math.nan
         self._last_rel_deg = 0.0
-        # Epochs past the window while its last fixes are still awaited: (distance, height, heading).
-        self._waiting: list[tuple[float, float, float]] = []
+        # Epochs past the window while its last fixes are still awaited: their step inputs.
+        self._waiting: list[tuple] = []
         self.north_m = 0.0
         self.east_m = 0.0
         self.down_m = 0.0
@@ -81,47 +84,84 @@ class DeadReckoning:
         arr = np.asarray(self._truth, np.float64)
         return tuple(np.interp(t_s, arr[:, 0], arr[:, c]) for c in (1, 2, 3))  # type: ignore[return-value]
 
-    def _offset_from_truth(self) -> float:
-        """Least-squares heading offset over the alignment epochs whose truth is in; NaN if none moves."""
+    def _alignment_truth(self) -> tuple[np.ndarray, np.ndarray, list[tuple]] | None:
+        """(displacement north + i east, down change, the epochs' step inputs) of the alignment epochs whose
+        truth is in and whose heading is known; None if there is none."""
         if len(self._truth) < 2 or not self._align_epochs:
-            return math.nan
+            return None
         t_first, t_last = self._truth[0][0], self._truth[-1][0]
         starts = np.array([s for s, _ in self._align_epochs])
-        rel = np.array([r for _, r in self._align_epochs])
+        rel = np.array([item[2] for _, item in self._align_epochs])
         ok = (starts >= t_first - _EPS_S) & (starts + self.window_s <= t_last + _EPS_S) & np.isfinite(rel)
         if not np.any(ok):
+            return None
+        n0, e0, d0 = self._truth_at(starts[ok])
+        n1, e1, d1 = self._truth_at(starts[ok] + self.window_s)
+        items = [item for (_, item), keep in zip(self._align_epochs, ok, strict=True) if keep]
+        return (n1 - n0) + 1j * (e1 - e0), d1 - d0, items
+
+    def _from_truth(self) -> float:
+        """Least-squares heading offset over the alignment epochs whose truth is in; NaN if none moves."""
+        got = self._alignment_truth()
+        if got is None:
             return math.nan
-        n0, e0, _ = self._truth_at(starts[ok])
-        n1, e1, _ = self._truth_at(starts[ok] + self.window_s)
-        displacement = (n1 - n0) + 1j * (e1 - e0)
-        total = complex(np.sum(displacement * np.exp(-1j * np.radians(rel[ok]))))
+        displacement, _, items = got
+        rel = np.array([item[2] for item in items])
+        total = complex(np.sum(displacement * np.exp(-1j * np.radians(rel))))
         if abs(total) < MIN_ALIGNMENT_DISPLACEMENT_M:
             return math.nan
         return math.degrees(cmath.phase(total))
 
+    def _fallback(self, reference_deg: float) -> float:
+        """Without a truth course: the sensors' own heading at start (else north)."""
+        return reference_deg if math.isfinite(reference_deg) else 0.0
+
     def _finish_alignment(self, reference_deg: float) -> None:
         self._aligned = True
         self._collecting = False
-        offset = self._offset_from_truth()
+        calibration = self._from_truth()
         if self._truth:
             n, e, d = self._truth_at(np.array([self.alignment_s]))
             self.north_m, self.east_m, self.down_m = float(n[0]), float(e[0]), float(d[0])
-        if math.isfinite(offset):
+        if self._usable(calibration):
             self._state = "aligned"
         else:
-            offset = reference_deg if math.isfinite(reference_deg) else 0.0
+            calibration = self._fallback(reference_deg)
             self._state = "no truth course" if self._truth else "no truth"
-        self._heading_offset_deg = offset
+        self._set_calibration(calibration)
         self._truth = []
         self._align_epochs = []
+
+    def _usable(self, calibration: float) -> bool:
+        return math.isfinite(calibration)
+
+    def _set_calibration(self, calibration: float) -> None:
+        self._heading_offset_deg = calibration
+
+    def _calibration(self) -> float:
+        return self._heading_offset_deg
+
+    def _provisional(self, reference_deg: float) -> float:
+        """During the window: the same least squares over the epochs whose truth is in."""
+        offset = self._from_truth()
+        return offset if math.isfinite(offset) else self._fallback(reference_deg)
 
     def step(
         self, start_s: float, distance_m: float, height_m: float, rel_heading_deg: float, reference_deg: float
     ) -> Step:
         """Advance by one epoch (window starting at ``start_s``); returns the position at its end."""
+        heading = self._epoch(start_s, (distance_m, height_m, self._held(rel_heading_deg)), reference_deg)
+        return Step(self.north_m, self.east_m, self.down_m, heading, self._state)
+
+    def _held(self, rel_heading_deg: float) -> float:
         if not math.isfinite(rel_heading_deg):
             rel_heading_deg = self._last_rel_deg  # no orientation this epoch: hold the last heading
         self._last_rel_deg = rel_heading_deg
+        return rel_heading_deg
+
+    def _epoch(self, start_s: float, item: tuple, reference_deg: float) -> float:
+        """One epoch's step inputs (their third the relative heading): the start at the truth, the
+        alignment at the window's end (waiting for its late fixes), then ``_apply``; returns the heading."""
         if not self._started:
             self._started = True
             if self._truth:
@@ -129,23 +169,29 @@ class DeadReckoning:
                 self.north_m, self.east_m, self.down_m = float(n[0]), float(e[0]), float(d[0])
         if not self._aligned and start_s + _EPS_S >= self.alignment_s:
             if self._collecting and self._truth and start_s < self.alignment_s + MAX_TRUTH_DELAY_S:
-                self._waiting.append((distance_m, height_m, rel_heading_deg))  # the window's fixes are late
+                self._waiting.append(item)  # the window's fixes are late
             else:
                 self._finish_alignment(reference_deg)
                 waited, self._waiting = self._waiting, []
-                for d, h, rel in waited:  # again, from the window's end, with the final alignment
-                    self._advance(d, h, rel + self._heading_offset_deg)
+                for w in waited:  # again, from the window's end, with the final alignment
+                    self._redo(w)
         if self._aligned:
-            offset = self._heading_offset_deg
+            calibration = self._calibration()
         else:
-            offset = self._offset_from_truth()
-            if not math.isfinite(offset):
-                offset = reference_deg if math.isfinite(reference_deg) else 0.0
+            calibration = self._provisional(reference_deg)
             if start_s + self.window_s <= self.alignment_s + _EPS_S:
-                self._align_epochs.append((start_s, rel_heading_deg))
-        heading = wrap_deg(rel_heading_deg + offset)
+                self._align_epochs.append((start_s, item))
+        return self._apply(item, calibration)
+
+    def _redo(self, item: tuple) -> None:
+        distance_m, height_m, rel = item
+        self._advance(distance_m, height_m, rel + self._heading_offset_deg)
+
+    def _apply(self, item: tuple, offset_deg: float) -> float:
+        distance_m, height_m, rel = item
+        heading = wrap_deg(rel + offset_deg)
         self._advance(distance_m, height_m, heading)
-        return Step(self.north_m, self.east_m, self.down_m, heading, self._state)
+        return heading
 
     def _advance(self, distance_m: float, height_m: float, heading_deg: float) -> None:
         psi = math.radians(heading_deg)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from runtime.core.errors import QuadnetError
-from runtime.core.manifest import TRAJECTORIES
+from runtime.core.manifest import ANY_TRAJECTORY, TRAJECTORIES
 from runtime.core.scoring import Summary, evaluate
 from runtime.core.timebase import truth_sensor_time_us
 from runtime.core.topics import TRUTH_TOPIC, imu_id_from_topic
@@ -34,15 +34,17 @@ class RunResult:
     models: ModelSet
 
 
-def trajectory_of(meta: dict) -> str:
-    """The models to use for a flight log: its metadata's trajectory/folder (straight flights are
-    horizontal)."""
+def trajectory_of(meta: dict) -> str | None:
+    """The trajectory of a flight log, from its metadata's trajectory/folder (straight flights are
+    horizontal); None where it does not say (a recording of a run that served any trajectory)."""
     value = str(meta.get("trajectory", meta.get("folder", "")))
     if value == "straight":
         return "horizontal"
+    if value in ("", ANY_TRAJECTORY):
+        return None
     if value not in TRAJECTORIES:
         raise QuadnetError(
-            f"the flight log does not say whether it is horizontal or vertical (got {value!r}); "
+            f"the flight log says its trajectory is {value!r}, not one of {', '.join(TRAJECTORIES)}; "
             "pass --trajectory"
         )
     return value
@@ -64,7 +66,7 @@ class OfflinePipeline:
     ) -> None:
         self.counters = Counters()
         self.outbox: list[EpochHead | ClosedEpoch] = []
-        self.navigator = Navigator(settings, models.spec, self.counters)
+        self.navigator = Navigator(settings, models.spec, self.counters, models)
         self.tracker = Tracker(
             settings,
             models.spec,
@@ -85,10 +87,7 @@ class OfflinePipeline:
         items = list(self.outbox)
         self.outbox.clear()
         for r in self.inference.run(items):
-            est = self.navigator.finish(
-                r.epoch, r.outputs["distance"], r.outputs.get("height", 0.0), r.streamed
-            )
-            self.estimates.append(est)
+            self.estimates.append(self.navigator.finish_epoch(r))
 
     def flush(self) -> None:
         self.drain()
@@ -104,11 +103,13 @@ def run_log_detailed(
     settings: TrackerSettings | None = None,
     precision: str = "float32",
     look_ahead: LookAhead | None = None,
+    model: str | None = None,
 ) -> RunResult:
-    """Every epoch's estimate of a flight log (``models``: a loaded ModelSet or the models directory)."""
+    """Every epoch's estimate of a flight log (``models``: a loaded ModelSet, or the models directory and
+    ``model`` the path to load from it: None the runtime's default)."""
     meta = read_flight_meta(log_path)
     if not isinstance(models, ModelSet):
-        models = load_models(models, trajectory_of(meta), precision)
+        models = load_models(models, trajectory_of(meta), precision, model=model)
     settings = settings or settings_for_log(meta, mode=mode, heading=heading)
     pipeline = OfflinePipeline(settings, models, look_ahead)
     decoder = pipeline.decoder
@@ -136,4 +137,5 @@ def summarize(log_path: str | Path, result: RunResult) -> Summary:
         result.models.spec.window_s,
         result.counters.dropped(),
         has_height=result.models.has_height,
+        spec=result.models.spec,
     )

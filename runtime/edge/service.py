@@ -127,9 +127,11 @@ def run_service(run: RunSettings, out: TextIO = sys.stdout, err: TextIO = sys.st
     if run.record is not None:
         check_record_path(run.record, run.replay)
     meta = read_flight_meta(run.replay) if run.replay else {}
-    trajectory = trajectory_of(meta) if run.replay else run.trajectory
+    trajectory = run.trajectory or (trajectory_of(meta) if run.replay else None)
     # Models first: a bad models directory fails before any Zenoh session or subscription exists.
-    models = load_models(run.models_dir, trajectory, run.precision, run.service.onnx_threads, run.streaming)
+    models = load_models(
+        run.models_dir, trajectory, run.precision, run.service.onnx_threads, run.streaming, run.model
+    )
     tracker_settings = _tracker_settings(run, meta, fleet_mode)
     plan = plan_session(run.zenoh)
     replay_zenoh = _replay_peer(plan) if run.replay else None
@@ -150,6 +152,7 @@ def run_service(run: RunSettings, out: TextIO = sys.stdout, err: TextIO = sys.st
                 counters.dropped(),
                 has_height=models.has_height,
                 latency_ms=list(worker.latency_ms),
+                spec=models.spec,
             )
             print(format_summary(summary), file=out, flush=True)
         else:

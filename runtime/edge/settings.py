@@ -12,10 +12,12 @@ from pathlib import Path
 
 from runtime.core.errors import QuadnetError
 from runtime.core.frames import GeodeticOrigin
+from runtime.core.labels import DISPLACEMENT
 from runtime.core.manifest import PRECISIONS, TRAJECTORIES
 from runtime.core.windows import MODES
 
 HEADINGS = ("sensor", "ahrs")
+MODELS = (DISPLACEMENT, "distance")  # --model: the displacement path, the paper's scalar path
 ZENOH_MODES = ("peer", "client")
 GRAVITY_MPS2 = 9.80665
 
@@ -55,6 +57,40 @@ class InputLimits:
 
 
 @dataclass(frozen=True)
+class VectorSettings:
+    """The displacement path's dead reckoning (``runtime.edge.vector_position``), chosen on validation
+    flights (reports/crossval.md, "Displacement")."""
+
+    # The first seconds of truth give a complex gain (angle and scale) between the predicted and the true
+    # displacements; its angle is used whole, its scale correction only in part (5 s of truth is too short
+    # to estimate a flight's speed bias), and never past these limits.
+    scale_share: float = 0.5
+    scale_min: float = 0.5
+    scale_max: float = 2.0
+    # On vertical flights: this share of the mean (truth up - predicted up) of the alignment epochs is added
+    # to every later epoch's up (a steady climb is hardly visible in 1 s of IMU data).
+    up_offset_share: float = 0.75
+    # The position's uncertainty: the epochs' own variances, plus what they do not cover, a bias per flight
+    # (fitted on validation flights): the speed scale and the heading left after the alignment (1-sigma,
+    # along and across the displacement since the alignment), the heading without any truth (the sensors'
+    # own yaws differ by 30-60 deg), and on vertical flights an up-rate bias (m/s, times the time since
+    # the alignment).
+    scale_sigma: float = 0.14
+    angle_sigma_rad: float = 0.14
+    no_truth_angle_sigma_rad: float = math.radians(45.0)
+    up_rate_sigma_mps: float = 0.1
+
+    def __post_init__(self) -> None:
+        values = (self.scale_share, self.up_offset_share, self.scale_sigma, self.angle_sigma_rad)
+        if not all(0 <= v <= 1 for v in values) or not 0 < self.scale_min <= 1 <= self.scale_max:
+            raise QuadnetError(
+                "vector settings: shares and bias sigmas within 0..1, scale_min <= 1 <= scale_max"
+            )
+        if not (self.no_truth_angle_sigma_rad >= 0 and self.up_rate_sigma_mps >= 0):
+            raise QuadnetError("vector settings: the no-truth angle and up-rate sigmas must be >= 0")
+
+
+@dataclass(frozen=True)
 class TrackerSettings:
     """What the online tracker needs besides the model window."""
 
@@ -85,6 +121,7 @@ class TrackerSettings:
     # timeout), 8.5 s at 60 Hz.
     ring_capacity_samples: int = 512
     limits: InputLimits = field(default_factory=InputLimits)
+    vector: VectorSettings = field(default_factory=VectorSettings)
 
     def __post_init__(self) -> None:
         if not self.drone_id or "/" in self.drone_id or any(c in self.drone_id for c in "*$?#"):
@@ -270,7 +307,8 @@ class RunSettings:
     models_dir: Path
     mode: str = "rda"
     drone_id: str = "drone1"
-    trajectory: str = "horizontal"  # with --replay: the log's
+    trajectory: str | None = None  # None: with --replay the log's, else unknown (the scalar path needs it)
+    model: str | None = None  # displacement | distance; None: displacement when the manifest has one
     heading: str = "sensor"
     imu_to_truth_offset_s: float = 0.0  # with --replay: the log's
     precision: str = "float32"
@@ -290,10 +328,12 @@ class RunSettings:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise QuadnetError(f"unknown mode {self.mode!r}; choose one of {', '.join(MODES)}")
-        if self.trajectory not in TRAJECTORIES:
+        if self.trajectory is not None and self.trajectory not in TRAJECTORIES:
             raise QuadnetError(
                 f"unknown trajectory {self.trajectory!r}; choose one of {', '.join(TRAJECTORIES)}"
             )
+        if self.model is not None and self.model not in MODELS:
+            raise QuadnetError(f"unknown model {self.model!r}; choose one of {', '.join(MODELS)}")
         if self.precision not in PRECISIONS:
             raise QuadnetError(f"unknown precision {self.precision!r}; choose one of {', '.join(PRECISIONS)}")
 

@@ -146,12 +146,7 @@ class Worker(threading.Thread):
         results = self.inference.run(items)
         t1 = time.perf_counter()
         drones = self.fleet.drones
-        estimates = [
-            drones[r.epoch.drone_id].navigator.finish(
-                r.epoch, r.outputs["distance"], r.outputs.get("height", 0.0), r.streamed
-            )
-            for r in results
-        ]
+        estimates = [drones[r.epoch.drone_id].navigator.finish_epoch(r) for r in results]
         t2 = time.perf_counter()
         self._emit(estimates)
         t3 = time.perf_counter()

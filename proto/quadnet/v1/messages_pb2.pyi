@@ -90,7 +90,7 @@ class GroundTruth(_message.Message):
     def __init__(self, timestamp_ns: _Optional[int] = ..., north_m: _Optional[float] = ..., east_m: _Optional[float] = ..., down_m: _Optional[float] = ..., height_m: _Optional[float] = ..., speed_mps: _Optional[float] = ..., heading_deg: _Optional[float] = ..., roll_deg: _Optional[float] = ..., pitch_deg: _Optional[float] = ..., home_distance_m: _Optional[float] = ..., latitude_deg: _Optional[float] = ..., longitude_deg: _Optional[float] = ..., altitude_msl_m: _Optional[float] = ..., velocity_ned_mps: _Optional[_Union[Vector3, _Mapping]] = ..., source_time_ms: _Optional[int] = ..., sensor_time_us: _Optional[int] = ...) -> None: ...
 
 class PositionEstimate(_message.Message):
-    __slots__ = ("drone_id", "epoch", "window_end_ns", "published_ns", "north_m", "east_m", "down_m", "delta_distance_m", "delta_height_m", "heading_deg", "mode", "imus_used", "degraded", "status", "epoch_start_s")
+    __slots__ = ("drone_id", "epoch", "window_end_ns", "published_ns", "north_m", "east_m", "down_m", "delta_distance_m", "delta_height_m", "heading_deg", "mode", "imus_used", "degraded", "status", "epoch_start_s", "delta_forward_m", "delta_left_m", "delta_up_m", "delta_sigma_m", "position_sigma_m", "model")
     DRONE_ID_FIELD_NUMBER: _ClassVar[int]
     EPOCH_FIELD_NUMBER: _ClassVar[int]
     WINDOW_END_NS_FIELD_NUMBER: _ClassVar[int]
@@ -106,6 +106,12 @@ class PositionEstimate(_message.Message):
     DEGRADED_FIELD_NUMBER: _ClassVar[int]
     STATUS_FIELD_NUMBER: _ClassVar[int]
     EPOCH_START_S_FIELD_NUMBER: _ClassVar[int]
+    DELTA_FORWARD_M_FIELD_NUMBER: _ClassVar[int]
+    DELTA_LEFT_M_FIELD_NUMBER: _ClassVar[int]
+    DELTA_UP_M_FIELD_NUMBER: _ClassVar[int]
+    DELTA_SIGMA_M_FIELD_NUMBER: _ClassVar[int]
+    POSITION_SIGMA_M_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
     drone_id: str
     epoch: int
     window_end_ns: int
@@ -121,7 +127,13 @@ class PositionEstimate(_message.Message):
     degraded: bool
     status: str
     epoch_start_s: float
-    def __init__(self, drone_id: _Optional[str] = ..., epoch: _Optional[int] = ..., window_end_ns: _Optional[int] = ..., published_ns: _Optional[int] = ..., north_m: _Optional[float] = ..., east_m: _Optional[float] = ..., down_m: _Optional[float] = ..., delta_distance_m: _Optional[float] = ..., delta_height_m: _Optional[float] = ..., heading_deg: _Optional[float] = ..., mode: _Optional[str] = ..., imus_used: _Optional[_Iterable[int]] = ..., degraded: _Optional[bool] = ..., status: _Optional[str] = ..., epoch_start_s: _Optional[float] = ...) -> None: ...
+    delta_forward_m: float
+    delta_left_m: float
+    delta_up_m: float
+    delta_sigma_m: Vector3
+    position_sigma_m: Vector3
+    model: str
+    def __init__(self, drone_id: _Optional[str] = ..., epoch: _Optional[int] = ..., window_end_ns: _Optional[int] = ..., published_ns: _Optional[int] = ..., north_m: _Optional[float] = ..., east_m: _Optional[float] = ..., down_m: _Optional[float] = ..., delta_distance_m: _Optional[float] = ..., delta_height_m: _Optional[float] = ..., heading_deg: _Optional[float] = ..., mode: _Optional[str] = ..., imus_used: _Optional[_Iterable[int]] = ..., degraded: _Optional[bool] = ..., status: _Optional[str] = ..., epoch_start_s: _Optional[float] = ..., delta_forward_m: _Optional[float] = ..., delta_left_m: _Optional[float] = ..., delta_up_m: _Optional[float] = ..., delta_sigma_m: _Optional[_Union[Vector3, _Mapping]] = ..., position_sigma_m: _Optional[_Union[Vector3, _Mapping]] = ..., model: _Optional[str] = ...) -> None: ...
 
 class DroneStatus(_message.Message):
     __slots__ = ("drone_id", "published_ns", "epoch", "status", "silent_s", "imu_samples", "dropped")
