@@ -37,7 +37,7 @@ import numpy as np
 from runtime.core.heading import YawSums
 from runtime.core.timebase import HALF_WRAP_US, WRAP_US, nearest_branch_us
 from runtime.core.windows import WindowSpec, model_rows, to_model_input
-from runtime.edge.agreement import Agreement
+from runtime.edge.agreement import Agreement, Verdict
 from runtime.edge.clocks import CONFIRMED, NEXT_STEP_US, Clocks
 from runtime.edge.diagnostics import Counters
 from runtime.edge.imu_state import STAGE_LIMIT, ImuState
@@ -116,7 +116,7 @@ class Tracker:
         self._leader_t_s = -math.inf  # the latest sample time of any IMU: epochs may close past it
         # Fixes before the first IMU sample: (north, east, down, sensor_time_us or None).
         self._pending_truth: list[tuple[float, float, float, int | None]] = []
-        self._head: tuple[EpochHead, dict[int, WindowPrefix]] | None = None
+        self._head: tuple[EpochHead, dict[int, WindowPrefix], Verdict] | None = None
         self._advance(0)
 
     @property
@@ -253,17 +253,26 @@ class Tracker:
         prefixes: dict[int, WindowPrefix] = {}
         for imu_id in sorted(self._imus):
             imu = self._imus[imu_id]
-            if imu.silent or imu_id in self._agreement.excluded:
+            if imu.silent:
                 continue
             pre = imu.prefix
             if imu.prefix_epoch != k or pre is None or pre.window is None:
+                if imu_id in self._agreement.excluded:
+                    continue  # (left out last epoch: not waited for)
                 return
             prefixes[imu_id] = pre
-        if not prefixes:
+        # The agreement is assessed here, off the close; the close takes this verdict when the same IMUs
+        # arrive (the prefix lacks the last column: one sample in 120 of the ratio, and of the count).
+        verdict = self._agreement.assess(
+            {i: p.window for i, p in prefixes.items() if p.window is not None},
+            {i: p.yaw_deg.size for i, p in prefixes.items()},
+        )
+        ids = tuple(i for i in prefixes if i not in verdict.out)
+        if not ids:
             return
-        rows = model_rows([p.window for p in prefixes.values() if p.window is not None], self.settings.mode)
-        head = EpochHead(self.settings.drone_id, k, tuple(prefixes), to_model_input(rows))
-        self._head = (head, prefixes)
+        rows = model_rows([prefixes[i].window for i in ids], self.settings.mode)
+        head = EpochHead(self.settings.drone_id, k, ids, to_model_input(rows))
+        self._head = (head, prefixes, verdict)
         self.out.append(head)
 
     # ------------------------------------------------------------------------------------------ epochs
@@ -341,7 +350,10 @@ class Tracker:
             windows[imu_id], stamps[imu_id], sums[imu_id], counts[imu_id], pre = got
             if pre is not None:
                 used_prefix[imu_id] = pre
-        disagree = self._agreement.check(windows, counts)
+        ahead = self._head[2] if self._head is not None and self._head[0].epoch == k else None
+        if ahead is None or ahead.ids != tuple(sorted(windows)):
+            ahead = self._agreement.assess(windows, counts)
+        disagree = self._agreement.accept(ahead)
         for imu_id in disagree:
             del windows[imu_id]
         self._advance(k + 1)
@@ -357,7 +369,7 @@ class Tracker:
         x = to_model_input(model_rows([windows[i] for i in ids], self.settings.mode)) if ids else None
         head = None
         if self._head is not None:
-            candidate, prefixes = self._head
+            candidate, prefixes, _ = self._head
             if (
                 candidate.epoch == k
                 and candidate.ids == ids
