@@ -6,6 +6,8 @@ EDGE := .venv-edge
 DEV := .venv
 LOG ?= data/flights/horizontal/path_04.mcap
 MODE ?= rda
+# empty: the runtime's default (the displacement model); MODEL=distance: the paper's scalar path
+MODEL ?=
 
 .PHONY: demo test lint bench reproduce clean
 
@@ -22,7 +24,7 @@ $(DEV)/.installed: pyproject.toml
 	touch $@
 
 demo: $(EDGE)/.installed
-	$(EDGE)/bin/runtime --models models/ --mode $(MODE) --replay $(LOG)
+	$(EDGE)/bin/runtime --models models/ --mode $(MODE) --replay $(LOG) $(if $(MODEL),--model $(MODEL))
 
 test: $(DEV)/.installed
 	$(DEV)/bin/ruff check .

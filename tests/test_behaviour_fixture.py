@@ -1,6 +1,7 @@
 """The demo flights' per-epoch estimates, stored before the restructure, stay the same (to float32
 rounding): RDA and ARA, sensor and AHRS heading, streaming pair and whole model, through the offline runner
-(the live tracker's code path)."""
+(the live tracker's code path). These are the scalar path's (``--model distance``): pinned here, since the
+runtime's default became the displacement model (tests/test_displacement.py)."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ FLIGHT_OF = {"horizontal": "horizontal/path_04.mcap", "vertical": "vertical/path
 def test_estimates_equal_the_stored_ones(key: str) -> None:
     trajectory, mode, heading, how = key.split("/")
     log = need_flight(FLIGHTS / FLIGHT_OF[trajectory])
-    models = load_models(need_models(), trajectory, streaming=how == "streaming")
+    models = load_models(need_models(), trajectory, streaming=how == "streaming", model="distance")
     got = run_log_detailed(log, models, mode, heading=heading).estimates
     want = RUNS[key]
     assert [e.epoch for e in got] == [w["epoch"] for w in want]

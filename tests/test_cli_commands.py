@@ -24,16 +24,29 @@ COMMAND_TESTS: dict[str, tuple[str, ...]] = {
         "tests/test_trainer_cli.py::test_import_dataset_writes_the_logs_and_counts_the_drops",
     ),
     "trainer import-xsens": ("tests/test_import_xsens.py::test_cli_writes_the_log",),
-    "trainer train": ("tests/test_trainer_cli.py::test_train_d1_distance_writes_a_run_that_loads",),
-    "trainer export": ("tests/test_trainer_cli.py::test_export_int8_writes_the_manifest_the_runtime_reads",),
+    "trainer train": (
+        "tests/test_trainer_cli.py::test_train_d1_distance_writes_a_run_that_loads",
+        "tests/test_displacement_cli.py::test_train_hv_displacement_writes_a_run_scored_on_both_test_flights",
+    ),
+    "trainer export": (
+        "tests/test_trainer_cli.py::test_export_int8_writes_the_manifest_the_runtime_reads",
+        "tests/test_displacement_cli.py::test_export_writes_the_displacement_entry_the_runtime_runs",
+    ),
     "trainer reproduce": (
         "tests/test_reproduce.py::test_reproduce_tiny_writes_every_table_the_models_and_the_figures",
+        "tests/test_displacement_cli.py::test_reproduce_only_displacement_puts_its_section_into_the_report",
     ),
-    "trainer crossval": ("tests/test_trainer_cli.py::test_crossval_one_fold_writes_its_report",),
+    "trainer crossval": (
+        "tests/test_trainer_cli.py::test_crossval_one_fold_writes_its_report",
+        "tests/test_displacement_cli.py::test_crossval_displacement_one_fold_runs_both_paths",
+    ),
     "trainer stamp": (
         "tests/test_model_contract.py::test_trainer_stamp_writes_the_shipped_files_from_unstamped_copies",
     ),
-    "runtime": ("tests/test_runtime_cli.py::test_the_demo_prints_one_line_per_epoch_and_the_summary",),
+    "runtime": (
+        "tests/test_runtime_cli.py::test_the_demo_prints_one_line_per_epoch_and_the_summary",
+        "tests/test_displacement.py::test_the_runtime_prints_the_paths_summary",
+    ),
     "runtime replay": (
         "tests/test_runtime_zenoh.py::test_replay_runtime_subscriber_rda",
         "tests/test_runtime_zenoh.py::test_clean_shutdown_within_2_s_with_a_complete_recording",

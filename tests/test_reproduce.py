@@ -21,9 +21,11 @@ def test_reproduce_tiny_writes_every_table_the_models_and_the_figures(tmp_path):
     assert "offset correction" in md and "Full trajectories" in md
     manifest = json.loads((tmp_path / "models" / "manifest.json").read_text())
     names = {e["name"] for e in manifest["models"]}
-    assert {"horizontal-distance", "vertical-distance", "vertical-height"} <= names
+    assert {"horizontal-distance", "vertical-distance", "vertical-height", "any-displacement"} <= names
     assert {e["precision"] for e in manifest["models"]} == {"float32", "int8"}
-    for png in ("fig7_D3-distance", "fig7_D4-height", "trajectory_horizontal", "trajectory_vertical"):
+    assert "Displacement path (the runtime's default)" in md
+    pngs = ("fig7_D3-distance", "fig7_D4-height", "trajectory_horizontal", "trajectory_vertical")
+    for png in (*pngs, "trajectory_displacement_horizontal_04", "trajectory_displacement_vertical_09"):
         assert (tmp_path / "reports" / f"{png}.png").stat().st_size > 10_000
     blob = json.loads((tmp_path / "reports" / "paper_tables.json").read_text())
     assert set(blob["runs"]) == {
@@ -32,3 +34,5 @@ def test_reproduce_tiny_writes_every_table_the_models_and_the_figures(tmp_path):
     }  # fmt: skip
     assert blob["runs"]["D3-distance-nooffset"]["samples"]["correct_offset"] is False
     assert blob["trajectories"]["horizontal-rda-sensor"]["epochs"] == 40
+    assert blob["trajectories"]["horizontal-rda-sensor"]["within_1sigma"] is None  # the scalar path
+    assert set(blob["displacement"]["test_flights"]) == {"horizontal_04", "vertical_09"}

@@ -131,6 +131,9 @@ def write_reports(results: dict, reports_dir: Path, k: int) -> Path:
             )
     md = reports_dir / "crossval.md"
     md.write_text("\n".join(lines) + "\n")
+    from trainer.displacement_crossval import resplice
+
+    resplice(reports_dir)  # the displacement path's section, when `--model displacement` has run
     return md
 
 
@@ -159,11 +162,33 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--reports", type=Path, default=Path("reports"), help="report folder (default reports/)")
     p.add_argument("--max-folds", type=int, default=None, help="stop after this many folds (smoke tests)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument(
+        "--model",
+        choices=("distance", "displacement"),
+        default="distance",
+        help="distance (default): the scalar models' per-epoch RMSE per folder; displacement: the joint "
+        "displacement model beside the scalar models on the same folds of both folders, each held-out flight "
+        "through the runtime on both paths (final error %% of distance flown, RMS and down error, "
+        "calibration); --folders is ignored",
+    )
+    p.add_argument(
+        "--members",
+        type=int,
+        default=None,
+        help="--model displacement: ensemble members per fold, both paths (default 2; the shipped models 4)",
+    )
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     import torch
+
+    if args.model == "displacement":
+        from trainer.displacement_crossval import run as run_displacement
+
+        return run_displacement(args)
+    if args.members is not None:
+        raise QuadnetError("--members is for --model displacement (the scalar runs use the shipped recipe's)")
 
     from trainer.samples import flight_paths
 

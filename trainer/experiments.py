@@ -16,7 +16,9 @@ from typing import Any
 import numpy as np
 
 from runtime.core.errors import QuadnetError
-from trainer.recipe import Recipe, add_recipe_options, recipe_from_args
+from runtime.core.labels import DISPLACEMENT
+from runtime.core.manifest import SCALAR_TASKS
+from trainer.recipe import Recipe, add_recipe_options, displacement_recipe_from_args, recipe_from_args
 from trainer.runs import RUNS_DIR, RunSummary, read_summary, run_name, source_commit, write_run
 from trainer.splits import (
     EXPERIMENTS,
@@ -176,8 +178,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "D1/D2 IMU 1 only) with the shipped recipe, evaluate it on its test flight and write the run folder "
         "runs/<experiment>-<task>[-<tag>]/ (best.pt, summary.json) that `trainer export` reads.",
     )
-    p.add_argument("experiment", choices=sorted(EXPERIMENTS), help="the paper's experiment (split and IMUs)")
-    p.add_argument("task", choices=("distance", "height"), help="what the model estimates per epoch")
+    p.add_argument(
+        "experiment",
+        choices=[*sorted(EXPERIMENTS), JOINT],
+        help=f"the paper's experiment (split and IMUs); {JOINT}: every horizontal and vertical flight but "
+        "the paper's two test flights (the displacement model's)",
+    )
+    p.add_argument(
+        "task",
+        choices=(*SCALAR_TASKS, DISPLACEMENT),
+        help=f"what the model estimates per epoch ({DISPLACEMENT}: only with {JOINT})",
+    )
     p.add_argument("--tag", default="", help="suffix of the run folder name")
     add_recipe_options(p)
     p.add_argument("--flights", type=Path, default=FLIGHTS_DIR, help="flight logs (default data/flights)")
@@ -185,7 +196,53 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
+# The displacement model's experiment: one model for both flight types (trainer.displacement_run).
+JOINT = "HV"
+
+
+def run_displacement(args: argparse.Namespace) -> int:
+    """`trainer train HV displacement`: the joint displacement run (``trainer.displacement_run``)."""
+    from trainer.displacement_run import joint_split, train_joint
+
+    if args.experiment != JOINT or args.task != DISPLACEMENT:
+        raise QuadnetError(
+            f"the {DISPLACEMENT} model is trained on experiment {JOINT} (every horizontal and vertical "
+            f"flight but the test flights): `trainer train {JOINT} {DISPLACEMENT}`; the scalar tasks take "
+            "D1-D4"
+        )
+    if args.no_offset_correction:
+        raise QuadnetError(
+            f"the {DISPLACEMENT} labels are always offset-corrected (drop --no-offset-correction)"
+        )
+    name = f"{JOINT}-{DISPLACEMENT}" + (f"-{args.tag}" if args.tag else "")
+    run_dir = train_joint(
+        displacement_recipe_from_args(args),
+        joint_split(args.flights),
+        Path(args.runs) / name,
+        args.flights,
+        command=args.command_line,
+    )
+    from trainer.displacement_run import read_displacement_summary
+
+    s = read_displacement_summary(run_dir)
+    parts = []
+    for flight, m in s.manifest_metrics().items():
+        f, left, up = m["rmse_forward_left_up_m"]
+        parts.append(
+            f"{flight} RMSE forward/left/up {f:.3f}/{left:.3f}/{up:.3f} m, planar norm "
+            f"{m['rmse_planar_norm_m']:.3f} m, within 1 sigma "
+            + "/".join(f"{100 * v:.0f}%" for v in m["within_1sigma"])
+        )
+    print(
+        f"{run_dir}: {s.members} member(s), {s.seconds['train']:.0f} s; test (4 IMUs RDA): "
+        + "; ".join(parts)
+    )
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if DISPLACEMENT in (args.task,) or args.experiment == JOINT:
+        return run_displacement(args)
     run_dir = train_experiment(
         get_experiment(args.experiment),
         args.task,

@@ -79,7 +79,18 @@ def _torch_export(module, dummy, path: Path, input_names: list[str], output_name
             opset_version=OPSET,
             dynamo=False,
         )
-    onnx.checker.check_model(onnx.load(str(path)), full_check=True)
+    # The exporter cannot always infer a non-batch output dim (a displacement model's Concat of means and
+    # log-variances comes out as a named dim): write the sizes the module gives, which the runtime checks.
+    with torch.no_grad():
+        ref = module(dummy)
+    shapes = [tuple(t.shape) for t in (ref if isinstance(ref, tuple | list) else (ref,))]
+    model = onnx.load(str(path))
+    for out, shape in zip(model.graph.output, shapes, strict=True):
+        for dim, size in zip(list(out.type.tensor_type.shape.dim)[1:], shape[1:], strict=True):
+            if not dim.HasField("dim_value"):
+                dim.dim_value = int(size)
+    onnx.save(model, str(path))
+    onnx.checker.check_model(model, full_check=True)
     return path
 
 

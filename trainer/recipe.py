@@ -102,15 +102,26 @@ def recipe(
 
 
 def displacement_recipe(config: str = "edge", seed: int = 0) -> Recipe:
-    """The displacement model's recipe, chosen on validation flights (reports/crossval.md, "Displacement":
-    /work/notes/displacement.md's 4-fold screening): the scalar recipe's augmentations and optimizer, 10
-    fixed epochs (no early stopping: nothing is selected on held-out flights), MSE for the first 3 then
-    Gaussian NLL, 4 members that differ by their seed only, each trained on every training flight."""
+    """The displacement model's recipe, chosen on validation flights (4-fold screening by flight over the
+    non-test flights; reports/crossval.md, "Displacement path", lists what was tried): the scalar recipe's
+    augmentations and optimizer, 10 fixed epochs (no early stopping: nothing is selected on held-out
+    flights), MSE for the first 3 then Gaussian NLL, 4 members that differ by their seed only, each trained
+    on every training flight."""
     if config == "tiny":
         train = TrainSettings(config="tiny", max_epochs=2, warmup_epochs=1, batch_size=256)
         return Recipe(replace(train, task=DISPLACEMENT, seed=seed), SampleSettings(30), 2)
     train = TrainSettings(config=config, task=DISPLACEMENT, max_epochs=10, warmup_epochs=3, seed=seed)
     return Recipe(train, SampleSettings(), EDGE_MEMBERS)
+
+
+def displacement_recipe_from_args(args: argparse.Namespace) -> Recipe:
+    """``displacement_recipe`` with the command line's --epochs, --seed, --stride, --members."""
+    r = displacement_recipe(args.config, args.seed)
+    return Recipe(
+        replace(r.train, max_epochs=args.epochs or r.train.max_epochs),
+        replace(r.samples, stride_samples=args.stride or r.samples.stride_samples),
+        args.members or r.members,
+    )
 
 
 def add_recipe_options(p: argparse.ArgumentParser) -> None:

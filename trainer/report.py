@@ -67,7 +67,10 @@ def write_report(
     trajectories: dict,
     timings: dict,
     tiny: bool,
+    displacement: tuple[dict, dict] | None = None,
 ) -> Path:
+    """``displacement``: (the test flights on both paths, ``trainer.displacement_report.test_flights``;
+    the displacement run's summary)."""
     reports_dir = Path(reports_dir)
     reports_dir.mkdir(parents=True, exist_ok=True)
     figures = plot_epochs(reports_dir, summaries) + plot_trajectories(reports_dir, trajectories)
@@ -118,6 +121,10 @@ def write_report(
     lines += offset_section(summaries)
     lines += ins_section(baselines["ins"])
     lines += trajectory_section(trajectories)
+    if displacement is not None:
+        from trainer.displacement_report import write_test_section
+
+        lines += [*write_test_section(reports_dir, displacement[0]), ""]
     lines += shipped_section(shipped)
     lines += ["What was tried on the validation flights to choose the recipe: [tuning.md](tuning.md).", ""]
     lines += [
@@ -142,6 +149,10 @@ def write_report(
         "timings": timings,
         "tiny": tiny,
     }
+    if displacement is not None:
+        from trainer.displacement_report import test_blob
+
+        blob["displacement"] = {"test_flights": test_blob(displacement[0]), "run": displacement[1]}
     (reports_dir / "paper_tables.json").write_text(json.dumps(blob, indent=1, default=str))
     return md
 
@@ -258,7 +269,7 @@ def trajectory_section(traj: dict) -> list[str]:
     if not traj:
         return ["## Full trajectories", "", "Not run.", ""]
     lines = [
-        "## Full trajectories (runtime offline runner, shipped models)",
+        "## Full trajectories (runtime offline runner, shipped scalar models: `--model distance`)",
         "",
         "Position dead-reckoned epoch by epoch from the per-epoch distance and the runtime's heading, "
         "initial position and heading aligned on the first seconds of truth (the runtime's default). Errors "

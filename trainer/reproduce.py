@@ -1,13 +1,18 @@
 """`trainer reproduce`: every experiment of the paper and its baselines, from the flight logs to the report.
 
-1. trains D1-D4 (each task) with the shipped recipe, plus D3 without the IMU-to-truth offset correction;
-2. exports the shipped models (D3 distance, D4 distance, D4 height; float32 and int8) into ``models/``;
+1. trains D1-D4 (each task) with the shipped recipe, plus D3 without the IMU-to-truth offset correction,
+   and the joint displacement model (HV, ``trainer.displacement_run``);
+2. exports the shipped models (D3 distance, D4 distance, D4 height, HV displacement; float32 and int8)
+   into ``models/``;
 3. runs the baselines on the same test epochs: the constant predictor, the model-based QDR, and the
    straight-line strapdown INS (Tables 1-2);
-4. dead-reckons each test flight with the runtime's offline runner (the live runtime's code path);
+4. dead-reckons each test flight with the runtime's offline runner (the live runtime's code path): the
+   scalar path (the paper's), then both paths side by side (``trainer.displacement_report``);
 5. writes ``reports/paper_tables.md`` (+ ``.json``) and the PNG figures.
 
-``--tiny`` runs the same pipeline on the tiny config with a few flights, for tests (about a minute).
+``--only displacement`` does steps 1, 2 and 4 for the displacement model alone and puts its section into
+the existing report (the paper's tables are kept). ``--tiny`` runs the same pipeline on the tiny config
+with a few flights, for tests (about a minute).
 """
 
 from __future__ import annotations
@@ -83,6 +88,35 @@ def train_all(settings: ReproduceSettings, command: str) -> dict[str, Path]:
     return runs
 
 
+def train_displacement(settings: ReproduceSettings, command: str) -> Path:
+    """The joint displacement run (``runs/HV-displacement``), reused as the scalar runs are."""
+    from trainer.displacement_run import RUN, joint_split, train_joint
+    from trainer.recipe import displacement_recipe
+
+    run_dir = settings.runs_dir / RUN
+    if settings.reuse_runs and (run_dir / SUMMARY).is_file():
+        print(f"reproduce: reusing {run_dir}", file=sys.stderr)
+        return run_dir
+    print(f"reproduce: training {RUN}", file=sys.stderr)
+    return train_joint(
+        displacement_recipe(settings.config, settings.seed),
+        joint_split(settings.flights_dir, settings.tiny),
+        run_dir,
+        settings.flights_dir,
+        progress=settings.progress,
+        command=command,
+    )
+
+
+def export_displacement(settings: ReproduceSettings, run_dir: Path, command: str) -> list[dict]:
+    from runtime.core.manifest import write_manifest
+    from trainer.export import export_run
+
+    entries = export_run(run_dir, settings.models_dir, settings.flights_dir, settings.int8, command)
+    write_manifest(settings.models_dir, entries)
+    return [e.to_json() for e in entries]
+
+
 def export_shipped(settings: ReproduceSettings, runs: dict[str, Path], command: str) -> list[dict]:
     from runtime.core.manifest import write_manifest
     from trainer.export import export_run
@@ -153,7 +187,8 @@ def trajectories(settings: ReproduceSettings) -> dict:
         truth_t_s = truth_times_s(log) + tracker.imu_to_truth_offset_s
         for mode in ("rda", "ara"):
             for heading in ("sensor", "ahrs"):
-                result = run_log_detailed(path, settings.models_dir, mode, heading=heading)
+                # The paper's scalar path explicitly: the runtime's default is the displacement model.
+                result = run_log_detailed(path, settings.models_dir, mode, heading=heading, model="distance")
                 s = summarize(path, result)
                 valid = [e for e in result.estimates if e.valid]
                 out[f"{exp.folder}-{mode}-{heading}"] = {
@@ -173,27 +208,77 @@ def trajectories(settings: ReproduceSettings) -> dict:
 
 
 def reproduce(settings: ReproduceSettings, command: str = "trainer reproduce") -> Path:
+    from trainer.displacement_report import test_flights
     from trainer.report import write_report
 
     t0 = time.perf_counter()
     timings = {}
     runs = train_all(settings, command)
+    disp_run = train_displacement(settings, command)
     timings["train_s"] = time.perf_counter() - t0
     t1 = time.perf_counter()
-    shipped = export_shipped(settings, runs, command)
+    shipped = export_shipped(settings, runs, command) + export_displacement(settings, disp_run, command)
     timings["export_s"] = time.perf_counter() - t1
     t2 = time.perf_counter()
     base = baselines(settings)
     timings["baselines_s"] = time.perf_counter() - t2
     t3 = time.perf_counter()
     traj = trajectories(settings)
+    displacement = test_flights(settings.models_dir, settings.flights_dir)
     timings["trajectories_s"] = time.perf_counter() - t3
     summaries = {name: read_summary(path).to_json() for name, path in runs.items()}
+    disp_summary = _displacement_summary(disp_run)
     # From the runs' own records, so that a report regenerated with --reuse-runs still shows what training
     # the figures took.
-    timings["train_s"] = sum(sum(s["seconds"].values()) for s in summaries.values())
+    timings["train_s"] = sum(sum(s["seconds"].values()) for s in (*summaries.values(), disp_summary))
     timings["total_s"] = sum(timings.values())
-    return write_report(settings.reports_dir, summaries, shipped, base, traj, timings, settings.tiny)
+    return write_report(
+        settings.reports_dir,
+        summaries,
+        shipped,
+        base,
+        traj,
+        timings,
+        settings.tiny,
+        displacement=(displacement, disp_summary),
+    )
+
+
+def _displacement_summary(run_dir: Path) -> dict:
+    from trainer.displacement_run import read_displacement_summary
+
+    blob = read_displacement_summary(run_dir).to_json()
+    blob.pop("history", None)
+    for ev in blob["test"].values():
+        ev.pop("series", None)
+    return blob
+
+
+def reproduce_displacement(settings: ReproduceSettings, command: str) -> Path:
+    """``--only displacement``: train (or reuse) and export the displacement model, run the test flights on
+    both paths, and put the displacement section into the existing report."""
+    import json
+
+    from trainer.displacement_report import splice, test_blob, test_flights, write_test_section
+
+    t0 = time.perf_counter()
+    run_dir = train_displacement(settings, command)
+    shipped = export_displacement(settings, run_dir, command)
+    tests = test_flights(settings.models_dir, settings.flights_dir)
+    lines = write_test_section(settings.reports_dir, tests)
+    md = Path(settings.reports_dir) / "paper_tables.md"
+    splice(md, lines, before="## Figures")
+    path = Path(settings.reports_dir) / "paper_tables.json"
+    blob = json.loads(path.read_text()) if path.is_file() else {}
+    blob["displacement"] = {
+        "test_flights": test_blob(tests),
+        "run": _displacement_summary(run_dir),
+        "shipped": shipped,
+        "seconds": round(time.perf_counter() - t0, 1),
+        "tiny": settings.tiny,
+    }
+    path.write_text(json.dumps(blob, indent=1, default=str))
+    return md
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -216,6 +301,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--reports", type=Path, default=Path("reports"), help="report folder (default reports/)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--reuse-runs", action="store_true", help="skip the runs already finished in --runs")
+    p.add_argument(
+        "--only",
+        choices=("displacement",),
+        default=None,
+        help="displacement: train and export the displacement model only (the scalar models of --models "
+        "stay), run the test flights on both paths and put its section into the existing report",
+    )
     p.set_defaults(run=run)
 
 
@@ -237,6 +329,9 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         reuse_runs=args.reuse_runs,
     )
-    report = reproduce(settings, args.command_line)
+    if args.only == "displacement":
+        report = reproduce_displacement(settings, args.command_line)
+    else:
+        report = reproduce(settings, args.command_line)
     print(f"wrote {report}")
     return 0
