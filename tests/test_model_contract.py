@@ -7,7 +7,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import io
-import json
 import re
 import shutil
 import tomllib
@@ -82,7 +81,7 @@ def set_prop(key: str, value: str | None):
 
 def one_error(models_dir: Path) -> str:
     with pytest.raises(QuadnetError) as exc:
-        load_models(models_dir, "horizontal")
+        load_models(models_dir, "horizontal", model="distance")
     message = str(exc.value)
     assert "\n" not in message
     return message
@@ -136,16 +135,14 @@ def test_trainer_stamp_writes_the_shipped_files_from_unstamped_copies(models_cop
     flights = ROOT / "data" / "flights"
     need_flight(flights / "horizontal" / "path_04.mcap")
     shipped = manifest(need_models())
-    commits = {e.get("commit") for e in shipped["models"]}
-    assert len(commits) == 1 and None not in commits, commits
+    # The scalar models and the displacement model were trained at different commits: each entry's
+    # is what the manifest says (stamp's default); --commit then records one for all.
+    commits = {e["name"]: e.get("commit") for e in shipped["models"]}
+    assert None not in commits.values(), commits
     for path in sorted(models_copy.glob("*.onnx")):
         rewrite(models_copy, path.name, lambda m, n=path.name: unstamped(m, n))
-    data = manifest(models_copy)
-    for e in data["models"]:
-        del e["commit"]
-    (models_copy / "manifest.json").write_text(json.dumps(data, indent=2) + "\n")
     assert all((models_copy / p.name).read_bytes() != p.read_bytes() for p in need_models().glob("*.onnx"))
-    args = ["stamp", "--models", str(models_copy), "--flights", str(flights), "--commit", commits.pop()]
+    args = ["stamp", "--models", str(models_copy), "--flights", str(flights)]
     with contextlib.redirect_stdout(io.StringIO()) as out:
         assert main(args) == 0
     for path in sorted(need_models().glob("*.onnx")):
@@ -155,3 +152,7 @@ def test_trainer_stamp_writes_the_shipped_files_from_unstamped_copies(models_cop
     assert len(printed) == len(shipped["models"]) + 1 and all(
         "bit-identical" in line for line in printed[:-1]
     )
+    one = sorted(c for c in commits.values() if c)[0]
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main([*args, "--commit", one]) == 0
+    assert {e["commit"] for e in manifest(models_copy)["models"]} == {one}

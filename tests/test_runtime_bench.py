@@ -81,7 +81,7 @@ def test_epochs_of_many_drones_in_one_model_call_equal_one_call_per_epoch(mode: 
     drones = {}
     for i in range(3):
         drone_settings = replace(settings, drone_id=f"d{i}")
-        nav = Navigator(drone_settings, models.spec)
+        nav = Navigator(drone_settings, models.spec, models=models)
         drones[f"d{i}"] = (
             Tracker(drone_settings, models.spec, outbox, nav.add_truth, nav.counters, models.streaming),
             nav,
@@ -99,7 +99,7 @@ def test_epochs_of_many_drones_in_one_model_call_equal_one_call_per_epoch(mode: 
             outbox.clear()
             for r in inference.run(items):
                 nav = drones[r.epoch.drone_id][1]
-                out[r.epoch.drone_id].append(nav.finish(r.epoch, r.outputs["distance"], 0.0, r.streamed))
+                out[r.epoch.drone_id].append(nav.finish_epoch(r))
     assert len(alone) > 30 and calls < 3 * len(alone)  # epochs of several drones went in one call
     for got in out.values():
         assert len(got) == len(alone)
@@ -112,6 +112,11 @@ def test_epochs_of_many_drones_in_one_model_call_equal_one_call_per_epoch(mode: 
                 b.heading_deg,
                 b.imus_used,
             )
+            # The sigmas come out of the close graph's mixture (Exp, Log): onnxruntime's vector kernels
+            # round those by the batch's length, so they agree to float32 rounding, not bit for bit.
+            assert a.model == b.model
+            assert a.delta_sigma_m == pytest.approx(b.delta_sigma_m, rel=1e-6)
+            assert a.position_sigma_m == pytest.approx(b.position_sigma_m, rel=1e-6)
 
 
 def test_a_window_built_one_sample_ahead_is_the_whole_span_window() -> None:

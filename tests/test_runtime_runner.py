@@ -18,7 +18,7 @@ from runtime.flightlog import iter_messages, read_flight, read_flight_meta
 def test_run_log_equals_the_trainers_offline_evaluation(mode: str) -> None:
     evaluate = pytest.importorskip("trainer.evaluate")
     log = need_flight(HORIZONTAL_04)
-    models = load_models(need_models(), "horizontal")
+    models = load_models(need_models(), "horizontal", model="distance")  # the trainer's scalar evaluation
     estimates = run_log_detailed(log, models, mode).estimates
     starts, pred = evaluate.predict_epochs(read_flight(log), models.models["distance"].session, mode)
     assert [e.epoch_start_s for e in estimates] == list(starts)

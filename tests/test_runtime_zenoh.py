@@ -81,12 +81,6 @@ def offline(mode: str, flight: Path = HORIZONTAL_04) -> list[Estimate]:
     return run_log_detailed(flight, models, mode, settings=settings).estimates
 
 
-def trainer_distances(mode: str, flight: Path = HORIZONTAL_04) -> np.ndarray:
-    evaluate = pytest.importorskip("trainer.evaluate")
-    models = load_models(need_models(), "horizontal")
-    return evaluate.predict_epochs(read_flight(flight), models.models["distance"].session, mode)[1]
-
-
 def runtime_args(mode: str, listen: int | None, connect: int | None, *extra: str) -> list[str]:
     args = ["--models", str(need_models()), "--mode", mode, "--drone", DRONE]
     if listen:
@@ -107,7 +101,7 @@ class Pipeline:
 def run_pipeline(mode: str, tmp: Path, record: bool, intruder: bool) -> Pipeline:
     """replay process -> runtime process -> this process's subscriber, the whole flight at --max."""
     flight = need_flight(HORIZONTAL_04)
-    n_expected = len(trainer_distances(mode))
+    n_expected = len(offline(mode))
     runtime_port = free_port()
     recording = tmp / f"run-{mode}.mcap" if record else None
     with positions_listener() as positions:
@@ -150,15 +144,22 @@ def rda_run(tmp_path_factory: pytest.TempPathFactory) -> Pipeline:
 
 
 def check_against_offline(run: Pipeline, mode: str) -> None:
-    expected = trainer_distances(mode)
-    got = run.received
-    assert [m.epoch for m in got] == list(range(len(expected)))  # one estimate per epoch, in order
-    assert np.max(np.abs(np.array([m.delta_distance_m for m in got]) - expected)) < 1e-4
-    # The positions too: the same tracker code, the same samples in the same order.
+    """The runtime's default path (the displacement model; the scalar path's agreement with the trainer's
+    evaluation is test_runtime_runner's) over Zenoh against the offline runner."""
     ref = offline(mode)
+    got = run.received
+    assert [m.epoch for m in got] == list(range(len(ref)))  # one estimate per epoch, in order
+    assert (
+        np.max(np.abs(np.array([m.delta_distance_m for m in got]) - [e.delta_distance_m for e in ref])) < 1e-4
+    )
+    # The positions too: the same tracker code, the same samples in the same order.
     for m, e in zip(got, ref, strict=True):
         assert (m.north_m, m.east_m, m.down_m) == pytest.approx(
             (e.north_m, e.east_m, e.down_m), abs=POSITION_TOL_M
+        )
+        assert m.model == e.model == "any-displacement" and m.HasField("delta_forward_m")
+        assert (m.delta_forward_m, m.delta_left_m, m.position_sigma_m.x) == pytest.approx(
+            (e.delta_forward_m, e.delta_left_m, e.position_sigma_m[0]), abs=POSITION_TOL_M
         )
         assert tuple(m.imus_used) == e.imus_used == (1, 2, 3, 4) and not m.degraded
         assert (
@@ -292,7 +293,7 @@ def publish_with_faults(session: zenoh.Session, cut_imu: int, cut_s: tuple[float
 
 def test_a_sensor_cut_off_and_restored_and_bad_payloads() -> None:
     need_flight(HORIZONTAL_04)
-    n_expected = len(trainer_distances("rda"))
+    n_expected = len(offline("rda"))
     with positions_listener() as positions:
         rt = Proc(runtime_args("rda", None, positions.port))
         try:

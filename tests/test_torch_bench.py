@@ -74,7 +74,11 @@ def test_a_file_that_does_not_fit_the_entrys_config_or_members_is_refused(tmp_pa
 
 def test_the_shipped_models_in_torch_give_onnxruntimes_outputs_on_real_windows() -> None:
     need_flight(HORIZONTAL_04)
-    entries = [e for e in read_manifest(need_models()) if e.precision == "float32"]
+    # The scalar models (the bench compares those; the displacement model's members share one input
+    # normalization, which the TorchScript exporter folds into one constant, so it is not rebuilt here).
+    entries = [
+        e for e in read_manifest(need_models()) if e.precision == "float32" and e.task != "displacement"
+    ]
     assert {e.trajectory for e in entries} == set(TEST_FLIGHTS)
     for entry in entries:
         x = flight_windows(read_flight(ROOT / TEST_FLIGHTS[entry.trajectory]), entry.spec)

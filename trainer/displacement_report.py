@@ -193,11 +193,11 @@ def test_section(tests: dict[str, dict[str, Any]], figures: list[Path]) -> list[
         "error in sigmas |",
         "|---|---:|---:|---:|---:|---:|---|---:|",
     ]
-    for key, runs in tests.items():
+    for runs in tests.values():
         r = flight_row(runs)
         w = " / ".join(_f(100 * v, 0) + "%" for v in (r["within_1sigma"] or [np.nan] * 3))
         lines.append(
-            f"| {key} ({r['flight']}) | {_f(r['final_pct'], 1)} ({_f(r['scalar_final_pct'], 1)}) "
+            f"| {r['flight']} | {_f(r['final_pct'], 1)} ({_f(r['scalar_final_pct'], 1)}) "
             f"| {_f(r['final_m'])} | {_f(r['rms_m'])} ({_f(r['scalar_rms_m'])}) "
             f"| {_f(r['down_m'])} ({_f(r['scalar_down_m'])}) | {_f(r['norm_rmse_m'], 3)} "
             f"({_f(r['scalar_rmse_m'], 3)}) | {w} | {_f(r['final_error_sigmas'])} |"
@@ -206,7 +206,8 @@ def test_section(tests: dict[str, dict[str, Any]], figures: list[Path]) -> list[
     for key, runs in tests.items():
         r = flight_row(runs)
         lines.append(
-            f"- {key}: final planar error {_f(r['final_pct'], 1)}% <= {TARGETS['final_pct_test']:.0f}%: "
+            f"- {r['flight']}: final planar error {_f(r['final_pct'], 1)}% <= "
+            f"{TARGETS['final_pct_test']:.0f}%: "
             f"{_verdict(r['final_pct'], TARGETS['final_pct_test'])} points"
             + (
                 f"; final down error {_f(abs(r['down_m']))} m <= {TARGETS['down_m']:.0f} m: "
@@ -289,6 +290,19 @@ def crossval_section(result: dict[str, Any]) -> list[str]:
             + ("met" if a["norm_rmse_m"] <= a["scalar_rmse_m"] else "missed"),
             f"- calibration: {_within_verdict(a['within_1sigma'])}",
         ]
+        # On vertical flights both paths take the up from the same fold's height model; the displacement
+        # path adds the up-rate offset calibrated on the first 5 s of truth, so the difference is its effect.
+        effect = [
+            f"{name}: {_f(f['down_median_m'])} m with it, {_f(f['scalar_down_median_m'])} m without "
+            + ("(better)" if f["down_median_m"] < f["scalar_down_median_m"] else "(worse)")
+            for name, f in figures.items()
+            if name.startswith("vertical") and f["down_median_m"] is not None
+        ]
+        if effect:
+            lines.append(
+                "- the 5 s up-rate offset is the only difference in the down error (both paths take the up "
+                "from the fold's height model); median down error " + "; ".join(effect)
+            )
     lines += [
         "",
         FLOOR,

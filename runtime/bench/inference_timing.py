@@ -78,9 +78,11 @@ def inference(models_dir: Path, plan: Plan, work: Path, say: Callable[[str], Non
     out: dict = {"batch": 1, "onnxruntime_threads": 1, "models": {}}
     torch_jobs: list[tuple[str, Path, np.ndarray]] = []
     for trajectory, flight in TEST_FLIGHTS.items():
-        f32 = load_models(models_dir, trajectory, "float32")
+        # The scalar path's models, as before the displacement model became the default (the torch
+        # comparison, trainer.torch_bench, rebuilds QuadNet ensembles only).
+        f32 = load_models(models_dir, trajectory, "float32", model="distance")
         try:
-            i8 = load_models(models_dir, trajectory, "int8")
+            i8 = load_models(models_dir, trajectory, "int8", model="distance")
         except QuadnetError:
             i8 = None
         x = flight_windows(read_flight(flight), f32.spec)
