@@ -369,6 +369,7 @@ def test_bench_quick_writes_every_figure(tmp_path: Path) -> None:
     hostile = report["hostile"]  # beside the flood: 500 foreign ids, malformed payloads
     assert hostile["estimates"] >= 5 and hostile["drones_seen"] == 1 and hostile["latency_ms"]["p99"] > 0
     assert hostile["received"] > hostile["sent"] > 0  # the flood is input too, counted and dropped
+    assert hostile["lost"] is None  # its flood counts as handled: no sent-minus-handled figure beside it
     assert hostile["fleet_counters"]["too_many_drones"] >= 500 - 128
     assert hostile["dropped"]["malformed"] + hostile["dropped"]["oversize"] > 100
     fleet = report["fleet"]

@@ -110,7 +110,7 @@ def _runs_table(report: dict) -> list[str]:
         lines.append(
             f"{label:<22} {lat['count']:>7} {lat['p50']:>8.2f} {lat['p90']:>8.2f} {lat['p99']:>8.2f} "
             f"{lat['max']:>8.2f} {r['cpu_s_per_flight_s_per_drone'] * 100:>9.2f}% {r['peak_rss_mb']:>7.0f} "
-            f"{r['lost']:>5} {r['other_load_cores']:>8.2f} cores"
+            f"{'-' if r['lost'] is None else r['lost']:>5} {r['other_load_cores']:>8.2f} cores"
         )
     lines.append(
         "  (CPU/drone: runtime CPU seconds per flight second per drone, % of one core; whole: "

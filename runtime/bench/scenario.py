@@ -95,7 +95,8 @@ class ScenarioResult:
     drones_seen: int
     sent: int
     received: int
-    lost: int
+    # The publishers' samples the runtime did not handle; None beside a flood (its messages count as handled).
+    lost: int | None
     unprocessed: int
     dropped: dict[str, int]
     runtime_cpu_s: float
@@ -252,7 +253,7 @@ def run_scenario(s: Scenario, workdir: Path, cpus: tuple[int, ...]) -> ScenarioR
         drones_seen=len(per_drone),
         sent=sent,
         received=received,
-        lost=sent - received,
+        lost=sent - received if s.flood is None else None,
         unprocessed=int(record["unprocessed"]),
         dropped=dict(record["dropped"]),
         runtime_cpu_s=cpu_s,
