@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
 import threading
@@ -353,6 +354,8 @@ def test_bench_quick_writes_every_figure(tmp_path: Path) -> None:
         timeout=300,
     )
     assert result.returncode == 0, result.stderr[-3000:]
+    logs = re.search(r"logs in (\S+)", result.stdout + result.stderr)
+    assert logs and not Path(logs.group(1)).exists()  # the processes' logs go once the bench succeeded
     report = json.loads(out.read_text())
     assert report["quick"] is True and report["date"]
     assert report["machine"]["cpu_model"] and report["machine"]["cores"] >= 1

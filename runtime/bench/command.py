@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -159,7 +160,10 @@ def run(args: argparse.Namespace) -> int:
     }
     work = Path(tempfile.mkdtemp(prefix="quadnet-bench-"))
     say = _Say()
-    say(f"pinned to CPUs {list(cpus)}; logs in {work}; load average {os.getloadavg()[0]:.2f}")
+    say(
+        f"pinned to CPUs {list(cpus)}; logs in {work} (removed when the bench succeeds); "
+        f"load average {os.getloadavg()[0]:.2f}"
+    )
     out["inference"] = inference_timing.inference(args.models, plan, work, say)
     out["int8_accuracy"] = accuracy.int8_accuracy(args.models, say)
 
@@ -205,6 +209,7 @@ def run(args: argparse.Namespace) -> int:
     out["targets"] = report.targets(out)
     out["machine"]["load_average_1m_at_end"] = round(os.getloadavg()[0], 2)
     report.write_report(args.out, out)
+    shutil.rmtree(work, ignore_errors=True)  # kept after a failure: the processes' logs say why
     print(report.format_table(out))
     print(f"bench: wrote {args.out} in {out['elapsed_s']:.0f} s")
     return 0
