@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
 import threading
@@ -358,6 +359,8 @@ def test_bench_quick_writes_every_figure(tmp_path: Path) -> None:
         timeout=300,
     )
     assert result.returncode == 0, result.stderr[-3000:]
+    logs = re.search(r"logs in (\S+)", result.stdout + result.stderr)
+    assert logs and not Path(logs.group(1)).exists()  # the processes' logs go once the bench succeeded
     report = json.loads(out.read_text())
     assert report["quick"] is True and report["date"]
     assert report["machine"]["cpu_model"] and report["machine"]["cores"] >= 1
@@ -374,6 +377,7 @@ def test_bench_quick_writes_every_figure(tmp_path: Path) -> None:
     hostile = report["hostile"]  # beside the flood: 500 foreign ids, malformed payloads
     assert hostile["estimates"] >= 5 and hostile["drones_seen"] == 1 and hostile["latency_ms"]["p99"] > 0
     assert hostile["received"] > hostile["sent"] > 0  # the flood is input too, counted and dropped
+    assert hostile["lost"] is None  # its flood counts as handled: no sent-minus-handled figure beside it
     assert hostile["fleet_counters"]["too_many_drones"] >= 500 - 128
     assert hostile["dropped"]["malformed"] + hostile["dropped"]["oversize"] > 100
     fleet = report["fleet"]
