@@ -1,8 +1,9 @@
 """The displacement model's run: one model for horizontal and vertical flights (experiment ``HV``).
 
-On validation flights one joint model did as well as one per trajectory type (reports/crossval.md,
-"Displacement"), so the shipped model is trained on every non-test flight of both folders (the paper's test
-flights, horizontal 4 and vertical 9, held out) and the runtime needs no trajectory for it. The run folder
+On validation flights one joint model did better per epoch than one per trajectory type (what was tried:
+reports/crossval.md, "Displacement path vs scalar path"), so the shipped model is trained on every non-test
+flight of both folders (the paper's test flights, horizontal 4 and vertical 9, held out) and the runtime
+needs no trajectory for it. The run folder
 ``runs/HV-displacement/`` holds ``best.pt`` and ``summary.json`` (a ``DisplacementSummary``: the recipe, the
 split, the per-epoch figures on the test flights, at 120 Hz and as a 60 Hz stream); ``trainer export``
 (``trainer.displacement_export``) turns it into ``models/any_displacement*.onnx``.

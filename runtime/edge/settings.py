@@ -59,7 +59,8 @@ class InputLimits:
 @dataclass(frozen=True)
 class VectorSettings:
     """The displacement path's dead reckoning (``runtime.edge.vector_position``), chosen on validation
-    flights (reports/crossval.md, "Displacement")."""
+    flights (what was tried: reports/crossval.md, "Displacement path vs scalar path"; the up-rate offset
+    did not help in that cross-validation, which says by how much)."""
 
     # The first seconds of truth give a complex gain (angle and scale) between the predicted and the true
     # displacements; its angle is used whole, its scale correction only in part (5 s of truth is too short
