@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 from trainer.cli import main
@@ -24,6 +25,10 @@ def test_reproduce_tiny_writes_every_table_the_models_and_the_figures(tmp_path):
     assert {"horizontal-distance", "vertical-distance", "vertical-height", "any-displacement"} <= names
     assert {e["precision"] for e in manifest["models"]} == {"float32", "int8"}
     assert "Displacement path (the runtime's default)" in md
+    # the shipped table lists the displacement model with its vector RMSE on both test flights
+    row = r"\| any-displacement \| any_displacement\.onnx \| float32 \| "
+    row += r"horizontal/path_04 \d+\.\d{3} \(vector\), vertical/path_09 \d+\.\d{3} \(vector\) \|"
+    assert re.search(row, md)
     pngs = ("fig7_D3-distance", "fig7_D4-height", "trajectory_horizontal", "trajectory_vertical")
     for png in (*pngs, "trajectory_displacement_horizontal_04", "trajectory_displacement_vertical_09"):
         assert (tmp_path / "reports" / f"{png}.png").stat().st_size > 10_000

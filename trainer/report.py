@@ -302,11 +302,21 @@ def shipped_section(shipped: list[dict]) -> list[str]:
         m = e["metrics"]
         agree = m.get("onnx_vs_torch_max_rel")
         lines.append(
-            f"| {e['name']} | {e['file']} | {e['precision']} | {fmt(m.get('test_rmse_rda_all_m'), 3)} "
+            f"| {e['name']} | {e['file']} | {e['precision']} | {_test_rmse(m)} "
             f"| {'–' if agree is None else f'{agree:.1e} rel'} |"
         )
     lines.append("")
     return lines
+
+
+def _test_rmse(metrics: dict) -> str:
+    """A scalar model's test RMSE; a displacement model's vector RMSE on each of its test flights."""
+    if "test_rmse_rda_all_m" in metrics:
+        return fmt(metrics["test_rmse_rda_all_m"], 3)
+    flights = {k: v for k, v in metrics.items() if isinstance(v, dict) and "rmse_vector_m" in v}
+    if not flights:
+        return "–"
+    return ", ".join(f"{k} {v['rmse_vector_m']:.3f} (vector)" for k, v in sorted(flights.items()))
 
 
 def plot_epochs(reports_dir: Path, summaries: dict[str, dict]) -> list[Path]:
