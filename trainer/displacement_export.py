@@ -9,7 +9,6 @@ flights (whole graph, streaming pair, int8 on the test flights), then stamped wi
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +18,14 @@ from runtime.core.manifest import ANY_TRAJECTORY, DISPLACEMENT_OUTPUT, ModelEntr
 from runtime.core.windows import to_model_input
 from runtime.edge.sessions import onnx_session
 from trainer.contract import flight_rows, stamp_entry
-from trainer.export import export_onnx, export_streaming, file_ref, onnx_vs_torch, quantize_int8
+from trainer.export import (
+    export_onnx,
+    export_streaming,
+    file_ref,
+    int8_entry,
+    onnx_vs_torch,
+    quantize_int8,
+)
 from trainer.splits import flight_file
 
 
@@ -86,14 +92,5 @@ def export_displacement_run(
                     "float32_rmse_vector_m": metrics[log.name]["rmse_vector_m"],
                     "within_1sigma": [round(v, 3) for v in m["within_1sigma"]],
                 }
-        entries.append(
-            replace(
-                entry,
-                name=q_name,
-                model=file_ref(q_path),
-                precision="int8",
-                metrics=q_metrics,
-                streaming=None,
-            )
-        )
+        entries.append(int8_entry(entry, q_name, q_path, q_metrics))
     return [stamp_entry(models_dir, e, calib) for e in entries]

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import sys
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +49,11 @@ SHIPPED_RUNS = ("D3-distance", "D4-distance", "D4-height", "HV-displacement")
 
 def file_ref(path: Path) -> FileRef:
     return FileRef(Path(path).name, sha256_hex(Path(path).read_bytes()))
+
+
+def int8_entry(entry: ModelEntry, name: str, path: Path, metrics: dict) -> ModelEntry:
+    """The manifest entry of a float32 entry's int8 copy (a whole graph: no streaming pair)."""
+    return replace(entry, name=name, model=file_ref(path), precision="int8", metrics=metrics, streaming=None)
 
 
 def export_onnx(model, path: Path, output_name: str = OUTPUT_NAME) -> Path:
@@ -271,8 +277,6 @@ def export_run(
     )
     entries = [entry]
     if int8:
-        from dataclasses import replace
-
         from runtime.flightlog import read_flight
 
         q_name = model_name(trajectory, task, "int8")
@@ -285,16 +289,7 @@ def export_run(
             "test_rmse_rda_1imu_m": q_eval["table"]["rda"][1]["rmse"],
             "float32_test_rmse_rda_all_m": metrics.get("test_rmse_rda_all_m"),
         }
-        entries.append(
-            replace(
-                entry,
-                name=q_name,
-                model=file_ref(q_path),
-                precision="int8",
-                metrics=q_metrics,
-                streaming=None,
-            )
-        )
+        entries.append(int8_entry(entry, q_name, q_path, q_metrics))
     # Each file says what it is (checked: the same outputs bit for bit), and the sha256s are the stamped
     # files'.
     return [stamp_entry(models_dir, e, calib) for e in entries]

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -114,7 +114,14 @@ class Navigator:
         """One GNSS fix at ``t_s`` on the IMU time base (the tracker places it)."""
         self._dr.add_truth(t_s, north_m, east_m, down_m)
 
-    def _relative_heading(self, c: ClosedEpoch) -> float:
+    def _relative_heading(self, c: ClosedEpoch, problems: list[str]) -> float:
+        """The epoch's heading relative to the start (NaN, noted in ``problems``, when none is known)."""
+        rel = self._heading_of(c)
+        if not math.isfinite(rel):
+            problems.append("no orientation: heading held")
+        return rel
+
+    def _heading_of(self, c: ClosedEpoch) -> float:
         sensor_rel = self._sensor.epoch({i: c.yaw[i] for i in c.ids})
         if self._ahrs is None:
             return sensor_rel
@@ -171,6 +178,16 @@ class Navigator:
             **values,  # type: ignore[arg-type]
         )
 
+    def _stepped(
+        self, c: ClosedEpoch, problems: list[str], streamed: bool, step: Any, **values: object
+    ) -> Estimate:
+        """The estimate at a dead-reckoning step's position (either path's step: north, east, down)."""
+        if step.status != "aligned":
+            problems.append(step.status)
+        return self._estimate(
+            c, problems, streamed, north_m=step.north_m, east_m=step.east_m, down_m=step.down_m, **values
+        )
+
     def finish(self, c: ClosedEpoch, distance_m: float, height_m: float, streamed: bool = False) -> Estimate:
         """The epoch's heading and dead-reckoning step, given the scalar models' outputs."""
         problems = list(c.problems)
@@ -181,19 +198,13 @@ class Navigator:
             c = replace(c, ids=())
         if not c.ids:
             return self._no_estimate(c, problems)
-        rel = self._relative_heading(c)
-        if not math.isfinite(rel):
-            problems.append("no orientation: heading held")
+        rel = self._relative_heading(c, problems)
         step = self._dr.step(c.start_s, distance_m, height_m, rel, self._sensor.reference_deg)
-        if step.status != "aligned":
-            problems.append(step.status)
-        return self._estimate(
+        return self._stepped(
             c,
             problems,
             streamed,
-            north_m=step.north_m,
-            east_m=step.east_m,
-            down_m=step.down_m,
+            step,
             delta_distance_m=distance_m,
             delta_height_m=height_m,
             heading_deg=wrap_deg(step.heading_deg),
@@ -222,20 +233,14 @@ class Navigator:
             c = replace(c, ids=())
         if not c.ids:
             return self._no_estimate(c, problems)
-        rel = self._relative_heading(c)
-        if not math.isfinite(rel):
-            problems.append("no orientation: heading held")
+        rel = self._relative_heading(c, problems)
         variances = (sigma[0] ** 2, sigma[1] ** 2, sigma[2] ** 2)
         step = self._dr.step_vector(c.start_s, forward, left, up, variances, rel, self._sensor.reference_deg)
-        if step.status != "aligned":
-            problems.append(step.status)
-        return self._estimate(
+        return self._stepped(
             c,
             problems,
             streamed,
-            north_m=step.north_m,
-            east_m=step.east_m,
-            down_m=step.down_m,
+            step,
             delta_distance_m=math.hypot(forward, left),
             delta_height_m=step.up_m,
             heading_deg=step.heading_deg,
