@@ -15,9 +15,9 @@ import numpy as np
 
 from runtime.core.labels import DISPLACEMENT
 from runtime.core.manifest import ANY_TRAJECTORY, DISPLACEMENT_OUTPUT, ModelEntry, model_name
-from runtime.core.windows import to_model_input
+from runtime.core.windows import WindowSpec
 from runtime.edge.sessions import onnx_session
-from trainer.contract import flight_rows, stamp_entry
+from trainer.contract import stamp_entry
 from trainer.export import (
     export_onnx,
     export_streaming,
@@ -25,23 +25,17 @@ from trainer.export import (
     int8_entry,
     onnx_vs_torch,
     quantize_int8,
+    sampled_rows,
 )
 from trainer.splits import flight_file
 
 
 def calibration_windows(
-    split_train: dict[str, tuple[int, ...]], flights_dir: Path, spec, n: int, seed: int = 0
-):
+    split_train: dict[str, tuple[int, ...]], flights_dir: Path, spec: WindowSpec, n: int, seed: int = 0
+) -> np.ndarray:
     """Real windows of the training flights of every folder (single IMUs and all-IMU averages)."""
-    from runtime.flightlog import read_flight
-
-    windows = []
-    for folder, paths in split_train.items():
-        for p in paths:
-            windows += flight_rows(read_flight(flight_file(flights_dir, folder, p)), spec)
-    rng = np.random.default_rng(seed)
-    pick = rng.choice(len(windows), size=min(n, len(windows)), replace=False)
-    return to_model_input([windows[i] for i in sorted(pick)])
+    paths = [flight_file(flights_dir, folder, p) for folder, ps in split_train.items() for p in ps]
+    return sampled_rows(paths, spec, n, seed)
 
 
 def export_displacement_run(

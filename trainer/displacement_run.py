@@ -89,11 +89,7 @@ class DisplacementSummary:
         return {
             "experiment": EXPERIMENT,
             "settings": asdict(self.settings),
-            "samples": {
-                "stride_samples": self.samples.stride_samples,
-                "correct_offset": self.samples.correct_offset,
-            },
-            "window": asdict(self.samples.spec),
+            **self.samples.to_json(),
             "model_config": self.model_config,
             "members": self.members,
             "params": self.params,
@@ -109,14 +105,9 @@ class DisplacementSummary:
     @classmethod
     def from_json(cls, item: Any, where: str) -> DisplacementSummary:
         try:
-            w = item["window"]
             return cls(
                 settings=TrainSettings.from_json(item["settings"]),
-                samples=SampleSettings(
-                    int(item["samples"]["stride_samples"]),
-                    bool(item["samples"]["correct_offset"]),
-                    WindowSpec(float(w["sample_rate_hz"]), int(w["window_samples"]), float(w["max_gap_s"])),
-                ),
+                samples=SampleSettings.from_json(item["samples"], item["window"]),
                 model_config=dict(item["model_config"]),
                 members=int(item["members"]),
                 params=int(item["params"]),

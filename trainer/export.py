@@ -213,13 +213,17 @@ def quantize_int8(float_path: Path, int8_path: Path, calibration: np.ndarray) ->
 def calibration_windows(summary: RunSummary, flights_dir: Path, n: int, seed: int = 0) -> np.ndarray:
     """Real training windows of the run (its window spec) for int8 calibration and the ONNX check: single
     IMUs and all-IMU averages."""
+    paths = [flight_file(flights_dir, summary.experiment.folder, p) for p in summary.split.train]
+    return sampled_rows(paths, summary.window, n, seed)
+
+
+def sampled_rows(paths: list[Path], spec: WindowSpec, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` of these flights' model rows (each IMU's windows and their RDA mean), drawn at random."""
     from runtime.flightlog import read_flight
 
     windows = []
-    for p in summary.split.train:
-        windows += flight_rows(
-            read_flight(flight_file(flights_dir, summary.experiment.folder, p)), summary.window
-        )
+    for path in paths:
+        windows += flight_rows(read_flight(path), spec)
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(windows), size=min(n, len(windows)), replace=False)
     return to_model_input([windows[i] for i in sorted(pick)])

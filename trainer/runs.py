@@ -89,11 +89,7 @@ class RunSummary:
         return {
             "experiment": asdict(self.experiment),
             "settings": asdict(self.settings),
-            "samples": {
-                "stride_samples": self.samples.stride_samples,
-                "correct_offset": self.samples.correct_offset,
-            },
-            "window": asdict(self.samples.spec),
+            **self.samples.to_json(),
             "model_config": self.model_config,
             "members": self.members,
             "params": self.params,
@@ -121,17 +117,13 @@ class RunSummary:
                 f"{where} is not a run summary of this trainer (no {', '.join(missing)}); {RETRAIN}"
             )
         try:
-            e, w = item["experiment"], item["window"]
+            e = item["experiment"]
             return cls(
                 experiment=Experiment(
                     e["name"], e["folder"], int(e["test"]), _ids(e["imu_ids"]), tuple(e["tasks"])
                 ),
                 settings=TrainSettings.from_json(item["settings"]),
-                samples=SampleSettings(
-                    int(item["samples"]["stride_samples"]),
-                    bool(item["samples"]["correct_offset"]),
-                    WindowSpec(float(w["sample_rate_hz"]), int(w["window_samples"]), float(w["max_gap_s"])),
-                ),
+                samples=SampleSettings.from_json(item["samples"], item["window"]),
                 model_config=dict(item["model_config"]),
                 members=int(item["members"]),
                 params=int(item["params"]),

@@ -13,8 +13,9 @@ where offset is the flight's IMU-to-truth time offset (positive: the IMU lags th
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -36,6 +37,22 @@ class SampleSettings:
     def __post_init__(self) -> None:
         if self.stride_samples < 1:
             raise QuadnetError(f"stride_samples must be >= 1, got {self.stride_samples}")
+
+    def to_json(self) -> dict[str, Any]:
+        """A run summary's ``samples`` and ``window`` items."""
+        return {
+            "samples": {"stride_samples": self.stride_samples, "correct_offset": self.correct_offset},
+            "window": asdict(self.spec),
+        }
+
+    @classmethod
+    def from_json(cls, samples: dict[str, Any], window: dict[str, Any]) -> SampleSettings:
+        w = window
+        return cls(
+            int(samples["stride_samples"]),
+            bool(samples["correct_offset"]),
+            WindowSpec(float(w["sample_rate_hz"]), int(w["window_samples"]), float(w["max_gap_s"])),
+        )
 
 
 DEFAULT_SAMPLES = SampleSettings()
