@@ -24,6 +24,9 @@ ROOT = Path(__file__).resolve().parents[1]
 # so runs are compared to these tolerances, not bit for bit.
 EPOCH_TOL_M = 1e-5
 POSITION_TOL_M = 1e-4
+# On the displacement path the heading is psi + angle(g), g fitted to the alignment epochs' predicted
+# vectors (runtime.edge.vector_position): 1e-5 m on a ~1 m epoch turns it by ~1e-5 rad (6e-4 deg).
+HEADING_TOL_DEG = 1e-3
 MODELS = ROOT / "models"
 FLIGHTS = ROOT / "data" / "flights"
 HORIZONTAL_04 = FLIGHTS / "horizontal" / "path_04.mcap"

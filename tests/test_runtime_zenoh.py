@@ -18,6 +18,7 @@ import pytest
 import zenoh
 from _runtime_support import (
     EPOCH_TOL_M,
+    HEADING_TOL_DEG,
     HORIZONTAL_04,
     POSITION_TOL_M,
     Proc,
@@ -239,7 +240,7 @@ def test_a_recorded_run_replayed_gives_the_same_estimates(rda_run: Pipeline, tmp
         assert (a.north_m, a.east_m, a.down_m) == pytest.approx(
             (b.north_m, b.east_m, b.down_m), abs=POSITION_TOL_M
         )
-        assert a.heading_deg == pytest.approx(b.heading_deg, abs=1e-9)
+        assert a.heading_deg == pytest.approx(b.heading_deg, abs=HEADING_TOL_DEG)
 
 
 def publish_with_faults(session: zenoh.Session, cut_imu: int, cut_s: tuple[float, float]) -> dict[str, int]:
