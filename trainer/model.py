@@ -157,12 +157,14 @@ class QuadNetEnsemble(nn.Module):
 
     Still one ONNX graph in, one number out; each member carries its own normalization buffers."""
 
+    member_type: type[QuadNet] = QuadNet
+
     def __init__(self, config: ModelConfig, members: int) -> None:
         super().__init__()
         if members < 1:
             raise QuadnetError(f"an ensemble needs at least one member, got {members}")
         self.config = config
-        self.members = nn.ModuleList(QuadNet(config) for _ in range(members))
+        self.members = nn.ModuleList(self.member_type(config) for _ in range(members))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.stack([m(x) for m in self.members]).mean(0)
@@ -225,15 +227,10 @@ def gaussian_mixture(outputs: torch.Tensor) -> torch.Tensor:
     return torch.cat([mu, torch.log(var)], dim=-1)
 
 
-class DisplacementEnsemble(nn.Module):
+class DisplacementEnsemble(QuadNetEnsemble):
     """Several DisplacementNets (different seeds) as one graph: the mixture of their predictions."""
 
-    def __init__(self, config: ModelConfig, members: int) -> None:
-        super().__init__()
-        if members < 1:
-            raise QuadnetError(f"an ensemble needs at least one member, got {members}")
-        self.config = config
-        self.members = nn.ModuleList(DisplacementNet(config) for _ in range(members))
+    member_type = DisplacementNet
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return gaussian_mixture(torch.stack([m(x) for m in self.members]))

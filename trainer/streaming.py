@@ -29,16 +29,9 @@ from torch import nn
 from torch.nn import functional as F
 
 from runtime.core.errors import QuadnetError
-from trainer.model import (
-    DisplacementEnsemble,
-    DisplacementNet,
-    ModelConfig,
-    QuadNet,
-    QuadNetEnsemble,
-    gaussian_mixture,
-)
+from trainer.model import ModelConfig, QuadNet, QuadNetEnsemble, gaussian_mixture
 
-Model = QuadNetEnsemble | QuadNet | DisplacementEnsemble | DisplacementNet
+Model = QuadNetEnsemble | QuadNet  # the displacement models are their subclasses
 
 HEAD_INPUT = "imu_head"
 LAST_INPUT = "imu_last"
@@ -116,9 +109,7 @@ class FusedEnsemble(nn.Module):
 
     def __init__(self, model: Model) -> None:
         super().__init__()
-        members = (
-            list(model.members) if isinstance(model, QuadNetEnsemble | DisplacementEnsemble) else [model]
-        )
+        members = list(model.members) if isinstance(model, QuadNetEnsemble) else [model]
         cfg = members[0].config
         self.config, self.k = cfg, len(members)
         self.plan = tail_plan(cfg)
