@@ -54,7 +54,7 @@ class ImuSample(_message.Message):
     def __init__(self, drone_id: _Optional[str] = ..., imu_id: _Optional[int] = ..., timestamp_ns: _Optional[int] = ..., sensor_time_us: _Optional[int] = ..., packet_counter: _Optional[int] = ..., acc: _Optional[_Union[Vector3, _Mapping]] = ..., gyr: _Optional[_Union[Vector3, _Mapping]] = ..., euler_deg: _Optional[_Union[Vector3, _Mapping]] = ..., quat: _Optional[_Union[Quaternion, _Mapping]] = ..., mag: _Optional[_Union[Vector3, _Mapping]] = ...) -> None: ...
 
 class GroundTruth(_message.Message):
-    __slots__ = ("timestamp_ns", "north_m", "east_m", "down_m", "height_m", "speed_mps", "heading_deg", "roll_deg", "pitch_deg", "home_distance_m", "latitude_deg", "longitude_deg", "altitude_msl_m", "velocity_ned_mps", "source_time_ms", "sensor_time_us")
+    __slots__ = ("timestamp_ns", "north_m", "east_m", "down_m", "height_m", "speed_mps", "heading_deg", "roll_deg", "pitch_deg", "home_distance_m", "latitude_deg", "longitude_deg", "altitude_msl_m", "velocity_ned_mps", "source_time_ms", "sensor_time_us", "horizontal_sigma_m", "vertical_sigma_m")
     TIMESTAMP_NS_FIELD_NUMBER: _ClassVar[int]
     NORTH_M_FIELD_NUMBER: _ClassVar[int]
     EAST_M_FIELD_NUMBER: _ClassVar[int]
@@ -71,6 +71,8 @@ class GroundTruth(_message.Message):
     VELOCITY_NED_MPS_FIELD_NUMBER: _ClassVar[int]
     SOURCE_TIME_MS_FIELD_NUMBER: _ClassVar[int]
     SENSOR_TIME_US_FIELD_NUMBER: _ClassVar[int]
+    HORIZONTAL_SIGMA_M_FIELD_NUMBER: _ClassVar[int]
+    VERTICAL_SIGMA_M_FIELD_NUMBER: _ClassVar[int]
     timestamp_ns: int
     north_m: float
     east_m: float
@@ -87,10 +89,12 @@ class GroundTruth(_message.Message):
     velocity_ned_mps: Vector3
     source_time_ms: int
     sensor_time_us: int
-    def __init__(self, timestamp_ns: _Optional[int] = ..., north_m: _Optional[float] = ..., east_m: _Optional[float] = ..., down_m: _Optional[float] = ..., height_m: _Optional[float] = ..., speed_mps: _Optional[float] = ..., heading_deg: _Optional[float] = ..., roll_deg: _Optional[float] = ..., pitch_deg: _Optional[float] = ..., home_distance_m: _Optional[float] = ..., latitude_deg: _Optional[float] = ..., longitude_deg: _Optional[float] = ..., altitude_msl_m: _Optional[float] = ..., velocity_ned_mps: _Optional[_Union[Vector3, _Mapping]] = ..., source_time_ms: _Optional[int] = ..., sensor_time_us: _Optional[int] = ...) -> None: ...
+    horizontal_sigma_m: float
+    vertical_sigma_m: float
+    def __init__(self, timestamp_ns: _Optional[int] = ..., north_m: _Optional[float] = ..., east_m: _Optional[float] = ..., down_m: _Optional[float] = ..., height_m: _Optional[float] = ..., speed_mps: _Optional[float] = ..., heading_deg: _Optional[float] = ..., roll_deg: _Optional[float] = ..., pitch_deg: _Optional[float] = ..., home_distance_m: _Optional[float] = ..., latitude_deg: _Optional[float] = ..., longitude_deg: _Optional[float] = ..., altitude_msl_m: _Optional[float] = ..., velocity_ned_mps: _Optional[_Union[Vector3, _Mapping]] = ..., source_time_ms: _Optional[int] = ..., sensor_time_us: _Optional[int] = ..., horizontal_sigma_m: _Optional[float] = ..., vertical_sigma_m: _Optional[float] = ...) -> None: ...
 
 class PositionEstimate(_message.Message):
-    __slots__ = ("drone_id", "epoch", "window_end_ns", "published_ns", "north_m", "east_m", "down_m", "delta_distance_m", "delta_height_m", "heading_deg", "mode", "imus_used", "degraded", "status", "epoch_start_s", "delta_forward_m", "delta_left_m", "delta_up_m", "delta_sigma_m", "position_sigma_m", "model")
+    __slots__ = ("drone_id", "epoch", "window_end_ns", "published_ns", "north_m", "east_m", "down_m", "delta_distance_m", "delta_height_m", "heading_deg", "mode", "imus_used", "degraded", "status", "epoch_start_s", "delta_forward_m", "delta_left_m", "delta_up_m", "delta_sigma_m", "position_sigma_m", "model", "source", "gnss_age_s", "gnss_rejected", "scale", "angle_deg", "reset_counter", "position_cov_ne_m2")
     DRONE_ID_FIELD_NUMBER: _ClassVar[int]
     EPOCH_FIELD_NUMBER: _ClassVar[int]
     WINDOW_END_NS_FIELD_NUMBER: _ClassVar[int]
@@ -112,6 +116,13 @@ class PositionEstimate(_message.Message):
     DELTA_SIGMA_M_FIELD_NUMBER: _ClassVar[int]
     POSITION_SIGMA_M_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
+    SOURCE_FIELD_NUMBER: _ClassVar[int]
+    GNSS_AGE_S_FIELD_NUMBER: _ClassVar[int]
+    GNSS_REJECTED_FIELD_NUMBER: _ClassVar[int]
+    SCALE_FIELD_NUMBER: _ClassVar[int]
+    ANGLE_DEG_FIELD_NUMBER: _ClassVar[int]
+    RESET_COUNTER_FIELD_NUMBER: _ClassVar[int]
+    POSITION_COV_NE_M2_FIELD_NUMBER: _ClassVar[int]
     drone_id: str
     epoch: int
     window_end_ns: int
@@ -133,7 +144,14 @@ class PositionEstimate(_message.Message):
     delta_sigma_m: Vector3
     position_sigma_m: Vector3
     model: str
-    def __init__(self, drone_id: _Optional[str] = ..., epoch: _Optional[int] = ..., window_end_ns: _Optional[int] = ..., published_ns: _Optional[int] = ..., north_m: _Optional[float] = ..., east_m: _Optional[float] = ..., down_m: _Optional[float] = ..., delta_distance_m: _Optional[float] = ..., delta_height_m: _Optional[float] = ..., heading_deg: _Optional[float] = ..., mode: _Optional[str] = ..., imus_used: _Optional[_Iterable[int]] = ..., degraded: _Optional[bool] = ..., status: _Optional[str] = ..., epoch_start_s: _Optional[float] = ..., delta_forward_m: _Optional[float] = ..., delta_left_m: _Optional[float] = ..., delta_up_m: _Optional[float] = ..., delta_sigma_m: _Optional[_Union[Vector3, _Mapping]] = ..., position_sigma_m: _Optional[_Union[Vector3, _Mapping]] = ..., model: _Optional[str] = ...) -> None: ...
+    source: str
+    gnss_age_s: float
+    gnss_rejected: int
+    scale: float
+    angle_deg: float
+    reset_counter: int
+    position_cov_ne_m2: float
+    def __init__(self, drone_id: _Optional[str] = ..., epoch: _Optional[int] = ..., window_end_ns: _Optional[int] = ..., published_ns: _Optional[int] = ..., north_m: _Optional[float] = ..., east_m: _Optional[float] = ..., down_m: _Optional[float] = ..., delta_distance_m: _Optional[float] = ..., delta_height_m: _Optional[float] = ..., heading_deg: _Optional[float] = ..., mode: _Optional[str] = ..., imus_used: _Optional[_Iterable[int]] = ..., degraded: _Optional[bool] = ..., status: _Optional[str] = ..., epoch_start_s: _Optional[float] = ..., delta_forward_m: _Optional[float] = ..., delta_left_m: _Optional[float] = ..., delta_up_m: _Optional[float] = ..., delta_sigma_m: _Optional[_Union[Vector3, _Mapping]] = ..., position_sigma_m: _Optional[_Union[Vector3, _Mapping]] = ..., model: _Optional[str] = ..., source: _Optional[str] = ..., gnss_age_s: _Optional[float] = ..., gnss_rejected: _Optional[int] = ..., scale: _Optional[float] = ..., angle_deg: _Optional[float] = ..., reset_counter: _Optional[int] = ..., position_cov_ne_m2: _Optional[float] = ...) -> None: ...
 
 class DroneStatus(_message.Message):
     __slots__ = ("drone_id", "published_ns", "epoch", "status", "silent_s", "imu_samples", "dropped")
