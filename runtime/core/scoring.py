@@ -5,7 +5,11 @@
 - ``evaluate``: a run's per-epoch estimates (a ``Track``) against the truth: the per-epoch distance (and
   height) RMSE on the labels of ``runtime.core.labels``, the final and RMS planar position error, the final
   down error, and the final error as % of the distance flown. Positions are compared with the truth at
-  each epoch's end (truth time = IMU time - the flight's IMU-to-truth offset).
+  each epoch's end (truth time = IMU time - the flight's IMU-to-truth offset). Where the track says which
+  epochs the navigation filter dead-reckoned (``Track.source``), every GNSS outage too: each stretch of at
+  least ``MIN_OUTAGE_S`` without a fused fix, from the last fix before it to the last epoch before the next
+  fix (or the flight's end), with the distance flown, the error at its end and the 1-sigma published there;
+  and the share of epochs whose true position is within the published 1-sigma, per axis.
 """
 
 from __future__ import annotations
@@ -20,6 +24,10 @@ from runtime.core.flight import FlightLog
 from runtime.core.labels import displacement_labels, labels_at
 from runtime.core.timebase import truth_times_s
 from runtime.core.windows import DEFAULT_WINDOW, WindowSpec
+
+# An outage in the summary: a stretch of at least this long without a fused fix (issue 18).
+MIN_OUTAGE_S = 5.0
+DEAD_RECKONING = "dead_reckoning"
 
 
 @dataclass(frozen=True)
@@ -83,6 +91,13 @@ class Track:
     vector_sigma_m: np.ndarray | None = None
     position_sigma_m: np.ndarray | None = None
     position_cov_ne_m2: np.ndarray | None = None
+    # The navigation filter ([n] each): where each position came from ("initializing", "gnss",
+    # "dead_reckoning"), the age of the last fused fix at the epoch's end (NaN before one), and the fixes
+    # fused and rejected up to the epoch.
+    source: np.ndarray | None = None
+    gnss_age_s: np.ndarray | None = None
+    gnss_fused: np.ndarray | None = None
+    gnss_rejected: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.start_s.size)
@@ -90,6 +105,33 @@ class Track:
     @property
     def has_vector(self) -> bool:
         return self.vector_m is not None and bool(np.all(np.isfinite(self.vector_m)))
+
+
+@dataclass(frozen=True)
+class Outage:
+    """A stretch without a fused fix, on the IMU time base (s): from the last fix before it to the end of
+    the last epoch before the next fix (or of the flight)."""
+
+    from_s: float
+    to_s: float
+    flown_m: float  # the truth's planar path over it
+    error_m: float  # the planar error at its end
+    sigma_m: float  # the planar 1-sigma published there (root of the north and east variances' sum)
+    first_epoch: int  # index into the track of its first and last dead-reckoned epoch
+    last_epoch: int
+    ended_by_fix: bool  # False: the flight ended first
+
+    @property
+    def error_pct(self) -> float:
+        return 100.0 * self.error_m / self.flown_m if self.flown_m > 0 else float("nan")
+
+    def line(self) -> str:
+        """The summary's line (binding: it is parsed)."""
+        return (
+            f"outage  from {self.from_s:.1f} s to {self.to_s:.1f} s: {self.flown_m:.1f} m flown, "
+            f"error at its end {self.error_m:.2f} m ({self.error_pct:.1f}% of the outage's path), "
+            f"1-sigma {self.sigma_m:.2f} m"
+        )
 
 
 @dataclass(frozen=True)
@@ -114,6 +156,14 @@ class Summary:
     within_1sigma: tuple[float, float, float] | None = None
     final_sigma_m: tuple[float, float, float] | None = None
     final_error_sigmas: float | None = None
+    # The navigation filter: the GNSS outages, the fixes fused and rejected, and the share of epochs whose
+    # true position (north, east, down) is within the published 1-sigma, over every epoch and over the
+    # dead-reckoned ones (during GNSS the truth is the fixes themselves: that share says little).
+    outages: tuple[Outage, ...] = ()
+    fixes_fused: int | None = None
+    fixes_rejected: int | None = None
+    position_within_1sigma: tuple[float, float, float] | None = None
+    dead_reckoning_within_1sigma: tuple[float, float, float] | None = None
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -169,13 +219,13 @@ def evaluate(
         np.sum(np.hypot(np.diff(np.interp(t_path, tt, north)), np.diff(np.interp(t_path, tt, east))))
     )
     final = float(err[-1])
-    uncertainty = {}
-    if track.has_vector:
-        final_error = (
-            track.north_m[-1] - np.interp(end[-1], tt, north),
-            track.east_m[-1] - np.interp(end[-1], tt, east),
-        )
-        uncertainty = _calibration(track, flight, spec, final_error)
+    final_error = (
+        track.north_m[-1] - np.interp(end[-1], tt, north),
+        track.east_m[-1] - np.interp(end[-1], tt, east),
+    )
+    uncertainty = _calibration(track, flight, spec, final_error) if track.has_vector else {}
+    truth_at_end = (np.interp(end, tt, north), np.interp(end, tt, east), np.interp(end, tt, down))
+    navigation = _navigation(track, truth_at_end, err, tt, north, east, offset, window_s)
     return Summary(
         flight=flight.name,
         epochs=len(track),
@@ -190,7 +240,71 @@ def evaluate(
         dropped=dict(dropped or {}),
         latency_ms=tuple(latency_ms),
         **uncertainty,
+        **navigation,
     )
+
+
+def _path_m(t0: float, t1: float, tt: np.ndarray, north: np.ndarray, east: np.ndarray) -> float:
+    """The truth's planar path length between two truth times."""
+    inside = (tt > t0) & (tt < t1)
+    t = np.concatenate([[t0], tt[inside], [t1]])
+    return float(np.sum(np.hypot(np.diff(np.interp(t, tt, north)), np.diff(np.interp(t, tt, east)))))
+
+
+def _navigation(
+    track: Track,
+    truth_at_end: tuple[np.ndarray, np.ndarray, np.ndarray],
+    err: np.ndarray,
+    tt: np.ndarray,
+    north: np.ndarray,
+    east: np.ndarray,
+    offset_s: float,
+    window_s: float,
+) -> dict:
+    """The filter's figures: outages, fixes, the positions' calibration (empty where the track has none)."""
+    out: dict = {}
+    if track.position_sigma_m is not None and np.all(np.isfinite(track.position_sigma_m)):
+        pos_err = np.abs(np.stack([track.north_m, track.east_m, track.down_m], 1) - np.stack(truth_at_end, 1))
+        within = pos_err <= track.position_sigma_m
+        out["position_within_1sigma"] = tuple(float(v) for v in within.mean(0))
+        if track.source is not None:
+            dr = track.source == DEAD_RECKONING
+            if dr.any():
+                out["dead_reckoning_within_1sigma"] = tuple(float(v) for v in within[dr].mean(0))
+    if track.gnss_fused is not None and track.gnss_rejected is not None and len(track.gnss_fused):
+        out["fixes_fused"] = int(track.gnss_fused[-1])
+        out["fixes_rejected"] = int(track.gnss_rejected[-1])
+    if track.source is None or track.gnss_age_s is None or track.position_sigma_m is None:
+        return out
+    end = track.start_s + window_s  # IMU time
+    dr = track.source == DEAD_RECKONING
+    outages = []
+    i, n = 0, len(track)
+    while i < n:
+        if not dr[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and dr[j + 1]:
+            j += 1
+        from_s, to_s = float(end[i] - track.gnss_age_s[i]), float(end[j])
+        if np.isfinite(from_s) and to_s - from_s >= MIN_OUTAGE_S - 1e-9:
+            sigma = track.position_sigma_m[j]
+            outages.append(
+                Outage(
+                    from_s,
+                    to_s,
+                    _path_m(from_s - offset_s, to_s - offset_s, tt, north, east),
+                    float(err[j]),
+                    float(np.hypot(sigma[0], sigma[1])),
+                    i,
+                    j,
+                    j + 1 < n,
+                )
+            )
+        i = j + 1
+    out["outages"] = tuple(outages)
+    return out
 
 
 def _calibration(track: Track, flight: FlightLog, spec: WindowSpec, final_error: tuple[float, float]) -> dict:
@@ -244,6 +358,9 @@ def format_summary(s: Summary) -> str:
                 f"  final position 1-sigma    N {n:.2f} m, E {e:.2f} m, D {d:.2f} m "
                 f"(the final planar error is {s.final_error_sigmas:.2f} sigma)"
             )
+        lines += [f"  {o.line()}" for o in s.outages]
+    if s.fixes_fused is not None:
+        lines.append(f"  fixes  fused {s.fixes_fused}, rejected {s.fixes_rejected}")
     if s.latency_ms:
         lat = np.asarray(s.latency_ms)
         lines.append(

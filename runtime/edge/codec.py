@@ -10,7 +10,9 @@ one reason (``runtime.edge.diagnostics.DROP_REASONS``):
   what an Xsens DOT measures (16 g, 2000 deg/s, with a margin), Euler angles past a turn, a quaternion not of
   unit norm (``out_of_range``), so one packet cannot blow an epoch's window up;
 - truth: an empty or foreign payload (fields a GroundTruth does not have) is ``malformed``, a fix outside
-  ``max_position_m`` is ``out_of_range``.
+  ``max_position_m`` is ``out_of_range``; its own accuracy (``horizontal_sigma_m``, ``vertical_sigma_m``,
+  optional) must be finite (else ``non_finite``), positive and at most ``max_fix_sigma_m`` (else
+  ``out_of_range``): the whole fix is dropped.
 
 Message objects are reused between parses and renewed every ``_RENEW_BYTES`` parsed bytes: upb keeps every
 earlier parse's submessages in a reused message's arena, so a byte bound (with the payload bound) is what
@@ -28,7 +30,7 @@ from google.protobuf.unknown_fields import UnknownFieldSet
 from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuSample, PositionEstimate
 from runtime.core.heading import yaw_from_quat_deg
 from runtime.core.topics import TRUTH_TOPIC, imu_topic
-from runtime.edge.navigator import Estimate
+from runtime.edge.navigation.navigator import Estimate
 from runtime.edge.tracker import Tracker
 
 _RENEW_BYTES = 256 * 1024
@@ -52,6 +54,7 @@ class Decoder:
         self.min_quat2 = (1.0 - limits.quat_norm_tolerance) ** 2
         self.max_quat2 = (1.0 + limits.quat_norm_tolerance) ** 2
         self.max_position = limits.max_position_m
+        self.max_fix_sigma = limits.max_fix_sigma_m
         # Called with (topic, message) for every input the tracker used (recording).
         self.on_input = on_input
         self._imu = ImuSample()
@@ -174,11 +177,32 @@ class Decoder:
         if not (-lim <= n <= lim and -lim <= e <= lim and -lim <= d <= lim):
             self.counters.out_of_range += 1
             return False
+        sigma_h = sigma_v = math.nan
+        # A log written before the fields existed decodes with its own, older schema.
+        if "horizontal_sigma_m" in msg.DESCRIPTOR.fields_by_name:
+            has = msg.HasField
+            if has("horizontal_sigma_m"):
+                sigma_h = msg.horizontal_sigma_m
+                if not self._sigma_ok(sigma_h):
+                    return False
+            if has("vertical_sigma_m"):
+                sigma_v = msg.vertical_sigma_m
+                if not self._sigma_ok(sigma_v):
+                    return False
         if sensor_time_us is None:
-            # A log written before the field existed decodes with its own, older schema.
             has_time = "sensor_time_us" in msg.DESCRIPTOR.fields_by_name and msg.HasField("sensor_time_us")
             sensor_time_us = msg.sensor_time_us if has_time else None
-        return self.tracker.add_truth(n, e, d, sensor_time_us)
+        return self.tracker.add_truth(n, e, d, sensor_time_us, sigma_h, sigma_v)
+
+    def _sigma_ok(self, sigma_m: float) -> bool:
+        """A fix's own 1-sigma: finite, positive, at most the limit (else counted, and the fix dropped)."""
+        if 0.0 < sigma_m <= self.max_fix_sigma:
+            return True
+        if math.isfinite(sigma_m):
+            self.counters.out_of_range += 1
+        else:
+            self.counters.non_finite += 1
+        return False
 
 
 def to_message(estimate: Estimate, published_ns: int) -> PositionEstimate:
@@ -206,6 +230,15 @@ def to_message(estimate: Estimate, published_ns: int) -> PositionEstimate:
         msg.delta_up_m = estimate.delta_up_m
         sx, sy, sz = estimate.delta_sigma_m
         msg.delta_sigma_m.x, msg.delta_sigma_m.y, msg.delta_sigma_m.z = sx, sy, sz
-        px, py, pz = estimate.position_sigma_m
+    px, py, pz = estimate.position_sigma_m
+    if math.isfinite(px):  # the navigation filter's (both paths)
         msg.position_sigma_m.x, msg.position_sigma_m.y, msg.position_sigma_m.z = px, py, pz
+        msg.position_cov_ne_m2 = estimate.position_cov_ne_m2[1]
+        msg.scale = estimate.scale
+        msg.angle_deg = estimate.angle_deg
+    msg.source = estimate.source
+    if math.isfinite(estimate.gnss_age_s):
+        msg.gnss_age_s = estimate.gnss_age_s
+    msg.gnss_rejected = estimate.gnss_rejected
+    msg.reset_counter = estimate.reset_counter
     return msg

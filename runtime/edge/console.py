@@ -6,7 +6,7 @@ import math
 import sys
 from typing import TextIO
 
-from runtime.edge.navigator import Estimate
+from runtime.edge.navigation.navigator import Estimate
 
 
 def epoch_line(e: Estimate) -> str:
@@ -14,12 +14,12 @@ def epoch_line(e: Estimate) -> str:
         return f"epoch {e.epoch:4d}  {e.status}"
     imus = ",".join(map(str, e.imus_used))
     sigma = ""
-    if math.isfinite(e.position_sigma_m[0]):  # the displacement path: the position's planar 1-sigma
+    if math.isfinite(e.position_sigma_m[0]):  # the position's planar 1-sigma
         sigma = f"+- {math.hypot(e.position_sigma_m[0], e.position_sigma_m[1]):5.2f} m  "
     return (
         f"epoch {e.epoch:4d}  N {e.north_m:9.2f}  E {e.east_m:9.2f}  D {e.down_m:7.2f} m  "
         f"dist {e.delta_distance_m:6.2f} m  dh {e.delta_height_m:+6.2f} m  {sigma}hdg {e.heading_deg:6.1f}  "
-        f"imus {imus:<8} {e.status}"
+        f"imus {imus:<8} {e.source:<14} {e.status}"
     )
 
 

@@ -66,6 +66,12 @@ class Counters:
     streamed_epochs: int = 0  # epochs finished by the models' close graphs (most of the inference ahead)
     imus_left_out: int = 0  # (epoch, IMU) pairs where a known IMU did not contribute
     imus_disagreeing: int = 0  # of which its window disagreed with the others' (clock, rate)
+    # The navigation filter's GNSS fixes (runtime.edge.navigation.gnss): fused, rejected by its innovation
+    # gate, stale (too late, too far ahead or over the buffer), and resets on rejected fixes that agreed.
+    gnss_fused: int = 0
+    gnss_rejected: int = 0
+    gnss_stale: int = 0
+    gnss_resets: int = 0
 
     def dropped(self) -> dict[str, int]:
         return {reason: getattr(self, reason) for reason in DROP_REASONS}

@@ -35,7 +35,7 @@ from runtime.core.topics import (
 from runtime.edge.codec import Decoder
 from runtime.edge.diagnostics import Counters, total
 from runtime.edge.inference import ModelSet
-from runtime.edge.navigator import Navigator
+from runtime.edge.navigation.navigator import Navigator
 from runtime.edge.settings import TrackerSettings
 from runtime.edge.tracker import ClosedEpoch, EpochHead, LookAhead, Tracker
 from runtime.edge.transport import KeyPut

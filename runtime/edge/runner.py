@@ -4,23 +4,27 @@ The messages go in log-time order, stamped with their log times (as ``runtime re
 real time), one at a time through the decoder and the tracker, and whatever the tracker puts out goes
 through the inference stage and the navigator at once, as a live worker does at the end of each batch. So
 this gives the live runtime's estimates on the same log. The trainer uses it for its full-trajectory
-figures.
+figures. Which GNSS fixes it feeds is a ``runtime.core.protocols.GnssPlan``, as ``runtime replay`` would
+publish them (``gnss_plan_for_log``: a dataset log's first 5 s, a recording's every fix).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import collections
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 from runtime.core.errors import QuadnetError
 from runtime.core.manifest import ANY_TRAJECTORY, TRAJECTORIES
+from runtime.core.protocols import DATASET_GNSS_WINDOW_S, FixSchedule, GnssPlan
 from runtime.core.scoring import Summary, evaluate
 from runtime.core.timebase import truth_sensor_time_us
 from runtime.core.topics import TRUTH_TOPIC, imu_id_from_topic
 from runtime.edge.codec import Decoder
 from runtime.edge.diagnostics import Counters
 from runtime.edge.inference import Inference, ModelSet, load_models
-from runtime.edge.navigator import Estimate, Navigator, track_of
+from runtime.edge.navigation.navigator import Estimate, Navigator, track_of
 from runtime.edge.settings import DEFAULTS, TrackerSettings
 from runtime.edge.tracker import ClosedEpoch, EpochHead, LookAhead, Tracker
 from runtime.flightlog import iter_messages, read_flight, read_flight_meta
@@ -32,6 +36,10 @@ class RunResult:
     counters: Counters
     settings: TrackerSettings
     models: ModelSet
+    gnss: GnssPlan = field(default_factory=GnssPlan)  # the fixes it was fed
+    # ``navigate`` only: the times (IMU base) of the fixes the plan moved, and of those the filter rejected.
+    jumped_t_s: tuple[float, ...] = ()
+    rejected_t_s: tuple[float, ...] = ()
 
 
 def trajectory_of(meta: dict) -> str | None:
@@ -50,6 +58,14 @@ def trajectory_of(meta: dict) -> str | None:
     return value
 
 
+def gnss_plan_for_log(meta: dict, plan: GnssPlan | None = None) -> GnssPlan:
+    """The fixes a replay of the log publishes: ``plan``, else for an imported dataset log its first 5 s (the
+    dataset's protocol), for a recording every fix it holds (what the live run had)."""
+    if plan is not None:
+        return plan
+    return GnssPlan() if "recorded_by" in meta else GnssPlan(window_s=DATASET_GNSS_WINDOW_S)
+
+
 def settings_for_log(
     meta: dict, base: TrackerSettings = DEFAULTS.tracker, **changes: object
 ) -> TrackerSettings:
@@ -59,14 +75,19 @@ def settings_for_log(
 
 
 class OfflinePipeline:
-    """One drone's decoder, tracker, navigator and inference stage, fed one message at a time."""
+    """One drone's decoder, tracker, navigator and inference stage, fed one message at a time
+    (``navigator``: anything with the navigator's ``add_truth`` and ``finish_epoch``; default a Navigator)."""
 
     def __init__(
-        self, settings: TrackerSettings, models: ModelSet, look_ahead: LookAhead | None = None
+        self,
+        settings: TrackerSettings,
+        models: ModelSet,
+        look_ahead: LookAhead | None = None,
+        navigator: Any = None,
     ) -> None:
         self.counters = Counters()
         self.outbox: list[EpochHead | ClosedEpoch] = []
-        self.navigator = Navigator(settings, models.spec, self.counters, models)
+        self.navigator = navigator or Navigator(settings, models.spec, self.counters, models)
         self.tracker = Tracker(
             settings,
             models.spec,
@@ -104,9 +125,11 @@ def run_log_detailed(
     precision: str = "float32",
     look_ahead: LookAhead | None = None,
     model: str | None = None,
+    gnss: GnssPlan | None = None,
 ) -> RunResult:
     """Every epoch's estimate of a flight log (``models``: a loaded ModelSet, or the models directory and
-    ``model`` the path to load from it: None the runtime's default)."""
+    ``model`` the path to load from it: None the runtime's default; ``gnss``: the fixes fed, as
+    ``gnss_plan_for_log``)."""
     meta = read_flight_meta(log_path)
     if not isinstance(models, ModelSet):
         models = load_models(models, trajectory_of(meta), precision, model=model)
@@ -116,17 +139,122 @@ def run_log_detailed(
     # As a replay stamps an imported flight's fixes (runtime.edge.replay): on the sensor clock.
     imported = "recorded_by" not in meta
     offset_s = float(meta.get("imu_to_truth_offset_s", 0.0))
+    plan = gnss_plan_for_log(meta, gnss)
+    schedule = FixSchedule(plan)
     for message in iter_messages(log_path):
+        schedule.start(message.log_time_ns)
         if message.topic == TRUTH_TOPIC:
-            sensor_us = truth_sensor_time_us(message.log_time_ns, offset_s) if imported else None
-            decoder.truth_message(message.message, sensor_us)
+            offset = schedule.fix(message.log_time_ns)
+            if offset is not None:
+                fix = message.message
+                if offset != (0.0, 0.0):
+                    fix = type(fix).FromString(fix.SerializeToString())
+                    fix.north_m += offset[0]
+                    fix.east_m += offset[1]
+                sensor_us = truth_sensor_time_us(message.log_time_ns, offset_s) if imported else None
+                decoder.truth_message(fix, sensor_us)
         else:
             imu_id = imu_id_from_topic(message.topic)
             if imu_id is not None:
                 decoder.imu_message(imu_id, message.message, stamp_ns=message.log_time_ns)
         pipeline.drain()
     pipeline.flush()
-    return RunResult(pipeline.estimates, pipeline.counters, settings, models)
+    return RunResult(pipeline.estimates, pipeline.counters, settings, models, plan)
+
+
+@dataclass
+class Capture:
+    """One pass of a log through the decoder, the tracker and the models: what its navigator was fed, in
+    order, each fix with its log time. ``navigate`` feeds it to a fresh navigator with any GNSS plan (and
+    navigation settings): the estimates of a run with that plan, the tracker and models run once."""
+
+    events: list = field(
+        default_factory=list
+    )  # (log_time_ns, t_s, north, east, down, sigma h, v) | EpochOutput
+    counters: Counters = field(default_factory=Counters)
+    settings: TrackerSettings = DEFAULTS.tracker
+    models: ModelSet | None = None
+    meta: dict = field(default_factory=dict)
+    log_start_ns: int = 0
+    log_end_ns: int = 0
+    _times: collections.deque = field(default_factory=collections.deque)
+
+    def add_truth(self, t_s: float, *fix: float) -> None:
+        self.events.append((self._times.popleft(), t_s, *fix))
+
+    def finish_epoch(self, r: Any) -> None:
+        self.events.append(r)
+
+
+def capture_log(
+    log_path: str | Path,
+    models: ModelSet | str | Path,
+    mode: str,
+    heading: str = "sensor",
+    settings: TrackerSettings | None = None,
+    precision: str = "float32",
+    model: str | None = None,
+) -> Capture:
+    """The log once through decoder, tracker and models, every fix kept (``navigate`` applies a plan)."""
+    meta = read_flight_meta(log_path)
+    if not isinstance(models, ModelSet):
+        models = load_models(models, trajectory_of(meta), precision, model=model)
+    settings = settings or settings_for_log(meta, mode=mode, heading=heading)
+    capture = Capture(settings=settings, models=models, meta=meta)
+    pipeline = OfflinePipeline(settings, models, navigator=capture)
+    capture.counters = pipeline.counters
+    decoder = pipeline.decoder
+    imported = "recorded_by" not in meta
+    offset_s = float(meta.get("imu_to_truth_offset_s", 0.0))
+    first = True
+    for message in iter_messages(log_path):
+        if first:
+            capture.log_start_ns, first = message.log_time_ns, False
+        capture.log_end_ns = message.log_time_ns
+        if message.topic == TRUTH_TOPIC:
+            sensor_us = truth_sensor_time_us(message.log_time_ns, offset_s) if imported else None
+            capture._times.append(message.log_time_ns)
+            if not decoder.truth_message(message.message, sensor_us):
+                capture._times.pop()
+        else:
+            imu_id = imu_id_from_topic(message.topic)
+            if imu_id is not None:
+                decoder.imu_message(imu_id, message.message, stamp_ns=message.log_time_ns)
+        pipeline.drain()
+    pipeline.flush()
+    return capture
+
+
+def navigate(
+    capture: Capture, gnss: GnssPlan | None = None, settings: TrackerSettings | None = None
+) -> RunResult:
+    """The run of a captured log with the plan's fixes (default ``gnss_plan_for_log``) through a fresh
+    navigator (``settings``: default the capture's)."""
+    assert capture.models is not None
+    settings = settings or capture.settings
+    plan = gnss_plan_for_log(capture.meta, gnss)
+    schedule = FixSchedule(plan)
+    schedule.start(capture.log_start_ns)
+    counters = Counters()
+    navigator = Navigator(settings, capture.models.spec, counters, capture.models)
+    navigator.filter.rejected_times = rejected = []
+    jumped = []
+    estimates = []
+    for event in capture.events:
+        if isinstance(event, tuple):
+            log_time_ns, t_s, north, east, down, sigma_h, sigma_v = event
+            offset = schedule.fix(log_time_ns)
+            if offset is not None:
+                if offset != (0.0, 0.0):
+                    jumped.append(t_s)
+                navigator.add_truth(t_s, north + offset[0], east + offset[1], down, sigma_h, sigma_v)
+        else:
+            estimates.append(navigator.finish_epoch(event))
+    total = Counters()
+    total.add(capture.counters)
+    for name in ("gnss_fused", "gnss_rejected", "gnss_stale", "gnss_resets"):
+        setattr(total, name, getattr(counters, name))
+    return RunResult(estimates, total, settings, capture.models, plan, tuple(jumped), tuple(rejected))
 
 
 def summarize(log_path: str | Path, result: RunResult) -> Summary:

@@ -31,7 +31,7 @@ from runtime.edge.console import EpochPrinter
 from runtime.edge.fleet import ANY_DRONE, Fleet, Kind, check_drone, subscription_key, wake_key
 from runtime.edge.inference import ModelSet, load_models
 from runtime.edge.live_view import LiveView
-from runtime.edge.navigator import track_of
+from runtime.edge.navigation.navigator import track_of
 from runtime.edge.process import exit_status, long_lived_heap, signal_name, stop_on_signals
 from runtime.edge.recorder import Recorder
 from runtime.edge.replay import replay_log

@@ -39,6 +39,9 @@ class InputLimits:
     quat_norm_tolerance: float = 0.1
     # Truth positions further than this from the flight start are not a fix of this flight.
     max_position_m: float = 100_000.0
+    # A fix's own accuracy (GroundTruth.horizontal_sigma_m, vertical_sigma_m) must be positive and at most
+    # this: a fix that says it is a kilometre off says nothing.
+    max_fix_sigma_m: float = 1000.0
     # A model output past this per epoch (50 m/s) is not a quadrotor's: the epoch gets no estimate.
     max_epoch_m: float = 50.0
 
@@ -50,6 +53,7 @@ class InputLimits:
             self.max_gyr_dps,
             self.max_angle_deg,
             self.max_position_m,
+            self.max_fix_sigma_m,
             self.max_epoch_m,
         )
         if not all(math.isfinite(v) and v > 0 for v in values) or not 0 < self.quat_norm_tolerance < 1:
@@ -57,38 +61,100 @@ class InputLimits:
 
 
 @dataclass(frozen=True)
-class VectorSettings:
-    """The displacement path's dead reckoning (``runtime.edge.vector_position``), chosen on validation
-    flights (what was tried: reports/crossval.md, "Displacement path vs scalar path"; the up-rate offset
-    did not help in that cross-validation, which says by how much)."""
+class NavigationSettings:
+    """The navigation filter (``runtime.edge.navigation``): GNSS fusion while fixes arrive, dead reckoning
+    on the models' epoch displacements when they stop. Noise values and gates were chosen on validation
+    flights only (the crossval folds' held-out non-test flights; reports/crossval.md, "GNSS protocols")."""
 
-    # The first seconds of truth give a complex gain (angle and scale) between the predicted and the true
-    # displacements; its angle is used whole, its scale correction only in part (5 s of truth is too short
-    # to estimate a flight's speed bias), and never past these limits.
-    scale_share: float = 0.5
+    # A fix without its own accuracy (GroundTruth.horizontal_sigma_m / vertical_sigma_m): this 1-sigma, m.
+    default_fix_sigma_m: float = 0.5
+    default_fix_vertical_sigma_m: float = 0.5
+    # "gnss" while the last fused fix is at most this old (a 1 Hz receiver's fix may land just after an
+    # epoch's close), then "dead_reckoning".
+    gnss_timeout_s: float = 1.5
+    # A fix is fused at the close of the epoch it falls in, moved to the epoch's end by the displacement
+    # the model gives for the rest of the epoch; a fix arriving later than that (a slow link) is moved by the
+    # displacement since its time, up to this old (older ones are dropped, counted as stale).
+    fix_max_age_s: float = 4.0
+    # Fixes waiting for their epoch's close (at most; the oldest goes first, counted as stale).
+    fix_buffer: int = 256
+    # What moving a fix along the model's displacement adds to its noise, beyond that displacement's own
+    # variance (the path within an epoch is not straight): 1-sigma per second moved, m/s.
+    fix_shift_sigma_mps: float = 1.0
+    # The innovation gate: a fix whose innovation (north, east, down) has a chi-square (3 dof) over this
+    # against its covariance is rejected and counted (25: beyond about 4.4 sigma).
+    gate_chi2: float = 25.0
+    # Fixes rejected in this many epochs in a row that agree among themselves (they move as the model
+    # says the drone moves) re-anchor the position on them (a reset; reset_counter is bumped).
+    reset_after_epochs: int = 3
+    # The model's calibration: angle (from the model's frame to the true course) and log speed scale, with
+    # a random walk each (per square root of a second), the scale's prior (log, 1-sigma) and limits; before
+    # any fix the angle is the sensors' own heading at start, this uncertain.
+    angle_walk_deg: float = 0.5
+    scale_walk: float = 0.005
+    scale_prior_sigma: float = 0.15
     scale_min: float = 0.5
     scale_max: float = 2.0
-    # On vertical flights: this share of the mean (truth up - predicted up) of the alignment epochs is added
-    # to every later epoch's up (a steady climb is hardly visible in 1 s of IMU data).
-    up_offset_share: float = 0.75
-    # The position's uncertainty: the epochs' own variances, plus what they do not cover, a bias per flight
-    # (fitted on validation flights): the speed scale and the heading left after the alignment (1-sigma,
-    # along and across the displacement since the alignment), the heading without any truth (the sensors'
-    # own yaws differ by 30-60 deg), and on vertical flights an up-rate bias (m/s, times the time since
-    # the alignment).
-    scale_sigma: float = 0.14
-    angle_sigma_rad: float = 0.14
-    no_truth_angle_sigma_rad: float = math.radians(45.0)
-    up_rate_sigma_mps: float = 0.1
+    no_fix_angle_sigma_deg: float = 45.0
+    # The up-rate bias (m/s, added to the model's up): prior 1-sigma on vertical flights (a steady climb is
+    # hardly visible in 1 s of IMU data) and on the others, and its random walk.
+    up_rate_prior_sigma_mps: float = 0.3
+    level_up_rate_prior_sigma_mps: float = 0.05
+    up_rate_walk_mps: float = 0.01
+    # The model's epoch variances (its log-variances) are scaled by this before they propagate.
+    model_variance_scale: float = 1.0
+    # The closed-form start of the calibration (complex least squares of the fixes' displacements on the
+    # model's, epoch by epoch): once this many epochs and this much aligned displacement are in (or the
+    # fixes stop), the filter takes over; the least squares' variance is scaled by this (the epochs' errors
+    # are correlated).
+    init_min_epochs: int = 3
+    init_min_m: float = 5.0
+    init_variance_scale: float = 4.0
+    # The scalar path (--model distance): the distance's 1-sigma along the heading, across it as a share of
+    # the distance (the nose is not the course), and the height change's.
+    distance_sigma_m: float = 0.4
+    distance_across_share: float = 0.5
+    height_sigma_m: float = 0.5
 
     def __post_init__(self) -> None:
-        values = (self.scale_share, self.up_offset_share, self.scale_sigma, self.angle_sigma_rad)
-        if not all(0 <= v <= 1 for v in values) or not 0 < self.scale_min <= 1 <= self.scale_max:
+        positive = (
+            self.default_fix_sigma_m,
+            self.default_fix_vertical_sigma_m,
+            self.gnss_timeout_s,
+            self.fix_max_age_s,
+            self.gate_chi2,
+            self.model_variance_scale,
+            self.init_variance_scale,
+            self.distance_sigma_m,
+            self.height_sigma_m,
+        )
+        if not all(math.isfinite(v) and v > 0 for v in positive):
             raise QuadnetError(
-                "vector settings: shares and bias sigmas within 0..1, scale_min <= 1 <= scale_max"
+                "navigation settings: fix sigmas, timeouts, gate and variance scales must be > 0"
             )
-        if not (self.no_truth_angle_sigma_rad >= 0 and self.up_rate_sigma_mps >= 0):
-            raise QuadnetError("vector settings: the no-truth angle and up-rate sigmas must be >= 0")
+        at_least_zero = (
+            self.fix_shift_sigma_mps,
+            self.angle_walk_deg,
+            self.scale_walk,
+            self.scale_prior_sigma,
+            self.no_fix_angle_sigma_deg,
+            self.up_rate_prior_sigma_mps,
+            self.level_up_rate_prior_sigma_mps,
+            self.up_rate_walk_mps,
+            self.init_min_m,
+            self.distance_across_share,
+        )
+        if not all(math.isfinite(v) and v >= 0 for v in at_least_zero):
+            raise QuadnetError("navigation settings: noise values must be finite numbers >= 0")
+        if not 0 < self.scale_min <= 1 <= self.scale_max:
+            raise QuadnetError("navigation settings: scale_min <= 1 <= scale_max, both positive")
+        if not (
+            16 <= self.fix_buffer <= 65536 and self.reset_after_epochs >= 1 and self.init_min_epochs >= 1
+        ):
+            raise QuadnetError(
+                "navigation settings: fix_buffer within 16..65536, reset_after_epochs and init_min_epochs "
+                ">= 1"
+            )
 
 
 @dataclass(frozen=True)
@@ -114,15 +180,13 @@ class TrackerSettings:
     # An IMU whose window disagrees with the other IMUs' this much (gyro, means removed, RMS over the
     # others' spread; three IMUs at least) is left out of the epoch: misaligned clock, aliased stream.
     disagreement_ratio: float = 3.0
-    # GNSS (truth) is trusted for this long from the start: initial position and heading offset.
-    truth_alignment_s: float = 5.0
     # Positive: an event at truth time tau appears at IMU time tau + offset (the flight log's metadata).
     imu_to_truth_offset_s: float = 0.0
     # Per-IMU ring buffer size; 512 samples hold 4.3 s at 120 Hz (a window, its neighbours and the silence
     # timeout), 8.5 s at 60 Hz.
     ring_capacity_samples: int = 512
     limits: InputLimits = field(default_factory=InputLimits)
-    vector: VectorSettings = field(default_factory=VectorSettings)
+    navigation: NavigationSettings = field(default_factory=NavigationSettings)
 
     def __post_init__(self) -> None:
         if not self.drone_id or "/" in self.drone_id or any(c in self.drone_id for c in "*$?#"):
@@ -137,10 +201,10 @@ class TrackerSettings:
             )
         if not 1 <= self.max_imus <= 64:
             raise QuadnetError(f"max_imus must be in 1..64, got {self.max_imus}")
-        for name in ("silence_timeout_s", "truth_alignment_s"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise QuadnetError(f"{name} must be a finite number >= 0, got {value}")
+        if not (math.isfinite(self.silence_timeout_s) and self.silence_timeout_s >= 0):
+            raise QuadnetError(
+                f"silence_timeout_s must be a finite number >= 0, got {self.silence_timeout_s}"
+            )
         if not math.isfinite(self.imu_to_truth_offset_s) or abs(self.imu_to_truth_offset_s) > 10:
             raise QuadnetError(
                 f"imu_to_truth_offset_s must be within +-10 s, got {self.imu_to_truth_offset_s}"

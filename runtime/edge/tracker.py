@@ -18,11 +18,11 @@ one model call per model serves all the drones of a batch, ``runtime.edge.infere
   keeps their states on the head.
 - ``ClosedEpoch``: at the close, the whole input, and the head it continues when nothing changed since
   (same IMUs, same prefixes); each used IMU's yaw sums for the heading; with the AHRS heading, every IMU's
-  samples since its last epoch. The navigator (``runtime.edge.navigator``) turns it and the model outputs
-  into the estimate.
+  samples since its last epoch. The navigator (``runtime.edge.navigation.navigator``) turns it and the model
+  outputs into the estimate.
 
 GNSS fixes are placed on the IMU clock (their own ``sensor_time_us`` where a replay set it, else the
-majority clock when they arrive) and handed to ``on_truth`` at once (the navigator's dead reckoning).
+majority clock when they arrive) and handed to ``on_truth`` at once (the navigation filter).
 Inputs the tracker cannot use are dropped and counted by reason in ``Counters``; it never raises on input.
 """
 
@@ -94,7 +94,7 @@ class Tracker:
         settings: TrackerSettings,
         spec: WindowSpec,
         out: list[EpochHead | ClosedEpoch],
-        on_truth: Callable[[float, float, float, float], None],
+        on_truth: Callable[[float, float, float, float, float, float], None],
         counters: Counters | None = None,
         stream_heads: bool = False,
         look_ahead: LookAhead | None = None,
@@ -115,7 +115,7 @@ class Tracker:
         self._catch_up_s = max(4.0 / spec.sample_rate_hz, 0.05)
         self._leader_t_s = -math.inf  # the latest sample time of any IMU: epochs may close past it
         # Fixes before the first IMU sample: (north, east, down, sensor_time_us or None).
-        self._pending_truth: list[tuple[float, float, float, int | None]] = []
+        self._pending_truth: list[tuple[float, float, float, int | None, float, float]] = []
         self._head: tuple[EpochHead, dict[int, WindowPrefix], Verdict] | None = None
         self._advance(0)
 
@@ -200,8 +200,8 @@ class Tracker:
             self._leader_t_s = t_s
             if self._pending_truth:
                 pending, self._pending_truth = self._pending_truth, []
-                for n, e, d, sensor_us in pending:
-                    self._place_truth(n, e, d, sensor_us)
+                for fix in pending:
+                    self._place_truth(*fix)
         if self._leader_t_s >= self._last_grid_s:
             self._close_ready()
 
@@ -212,7 +212,13 @@ class Tracker:
         return (ref - origin) / 1e6
 
     def add_truth(
-        self, north_m: float, east_m: float, down_m: float, sensor_time_us: int | None = None
+        self,
+        north_m: float,
+        east_m: float,
+        down_m: float,
+        sensor_time_us: int | None = None,
+        sigma_h_m: float = math.nan,
+        sigma_v_m: float = math.nan,
     ) -> bool:
         """One GNSS fix (values already checked); True when used.
 
@@ -223,12 +229,20 @@ class Tracker:
         replay speed, and offline."""
         self.counters.truth_samples += 1
         if self._clocks.origin_us is None:  # placed when the first IMU sample gives the clock
-            self._pending_truth.append((north_m, east_m, down_m, sensor_time_us))
+            self._pending_truth.append((north_m, east_m, down_m, sensor_time_us, sigma_h_m, sigma_v_m))
         else:
-            self._place_truth(north_m, east_m, down_m, sensor_time_us)
+            self._place_truth(north_m, east_m, down_m, sensor_time_us, sigma_h_m, sigma_v_m)
         return True
 
-    def _place_truth(self, north_m: float, east_m: float, down_m: float, sensor_time_us: int | None) -> None:
+    def _place_truth(
+        self,
+        north_m: float,
+        east_m: float,
+        down_m: float,
+        sensor_time_us: int | None,
+        sigma_h_m: float = math.nan,
+        sigma_v_m: float = math.nan,
+    ) -> None:
         origin = self._clocks.origin_us
         assert origin is not None
         ref = self._clocks.majority_us()
@@ -237,7 +251,7 @@ class Tracker:
             t_s = (ref_us - origin) / 1e6 + self.settings.imu_to_truth_offset_s
         else:
             t_s = (nearest_branch_us(sensor_time_us, ref_us) - origin) / 1e6
-        self.on_truth(t_s, north_m, east_m, down_m)
+        self.on_truth(t_s, north_m, east_m, down_m, sigma_h_m, sigma_v_m)
 
     def flush(self) -> None:
         """End of the stream: close every epoch that some IMU still covers (the others count as silent)."""

@@ -22,7 +22,7 @@ from proto.quadnet.v1.messages_pb2 import DroneStatus
 from runtime.edge.codec import to_message
 from runtime.edge.fleet import Drone, Fleet, Kind
 from runtime.edge.inference import Inference
-from runtime.edge.navigator import Estimate
+from runtime.edge.navigation.navigator import Estimate
 from runtime.edge.settings import ServiceSettings
 from runtime.edge.taps import Taps
 from runtime.edge.transport import Inbound

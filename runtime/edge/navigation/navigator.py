@@ -1,18 +1,19 @@
-"""One drone's navigation state: a closed epoch and its model outputs -> heading, dead reckoning, estimate.
+"""One drone's navigation: a closed epoch and its model outputs -> heading, the filter's step, estimate.
 
 The heading is the sensors' own (``runtime.core.heading.SensorHeading`` on each used IMU's yaw sums) or,
 with ``--heading ahrs``, an imufusion AHRS per IMU fed every sample once (the tracker hands them over at
-each close). The position, aligned on the truth fixes of the first seconds (``add_truth``), is on the
-scalar path ``runtime.edge.position.DeadReckoning`` (the epoch's distance along the heading), on the
-displacement path ``runtime.edge.vector_position.VectorDeadReckoning`` (the epoch's vector rotated by the
-heading, its uncertainty propagated). Epochs must come in order, as the tracker closes them.
+each close): the relative heading psi the models' frame turns with. The epoch's motion is the displacement
+model's vector (``runtime.edge.navigation.displacement``) or, on the scalar path, the distance along psi
+(``runtime.edge.navigation.distance``); both propagate the one navigation filter
+(``runtime.edge.navigation.state``), which fuses the GNSS fixes (``add_truth``) as they come. Epochs must come
+in order, as the tracker closes them.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -20,10 +21,11 @@ from runtime.core.heading import AhrsHeading, SensorHeading, wrap_deg
 from runtime.core.scoring import Track
 from runtime.core.windows import WindowSpec
 from runtime.edge.diagnostics import Counters
-from runtime.edge.position import DeadReckoning
+from runtime.edge.navigation.displacement import vector_motion
+from runtime.edge.navigation.distance import distance_motion
+from runtime.edge.navigation.state import INITIALIZING, NavigationFilter, Snapshot
 from runtime.edge.settings import TrackerSettings
 from runtime.edge.tracker import ClosedEpoch
-from runtime.edge.vector_position import VectorDeadReckoning
 
 if TYPE_CHECKING:
     from runtime.edge.inference import EpochOutput, ModelSet
@@ -51,14 +53,24 @@ class Estimate:
     status: str
     valid: bool = True
     # The displacement path (NaN on the scalar path): the models' epoch output (forward, left, up; up from
-    # the height model where one runs) and its 1-sigma, the position's 1-sigma (north, east, down) and
-    # planar covariance (north-north, north-east, east-east).
+    # the height model where one runs) and its 1-sigma.
     delta_forward_m: float = math.nan
     delta_left_m: float = math.nan
     delta_up_m: float = math.nan
     delta_sigma_m: tuple[float, float, float] = NAN3
+    # The navigation filter (both paths): the position's 1-sigma (north, east, down) and planar covariance
+    # (north-north, north-east, east-east); where the position comes from, the age of the last fused fix
+    # (NaN before one), the fixes fused and rejected so far, the model's calibration (speed scale, angle
+    # from the model's frame to the true course, deg) and the resets a consumer must not integrate.
     position_sigma_m: tuple[float, float, float] = NAN3
     position_cov_ne_m2: tuple[float, float, float] = NAN3
+    source: str = INITIALIZING
+    gnss_age_s: float = math.nan
+    gnss_fused: int = 0
+    gnss_rejected: int = 0
+    scale: float = math.nan
+    angle_deg: float = math.nan
+    reset_counter: int = 0
     model: str = ""  # the manifest names of the models used
 
 
@@ -83,6 +95,10 @@ def track_of(estimates: list[Estimate]) -> Track:
         vector_sigma_m=cols("delta_sigma_m"),
         position_sigma_m=cols("position_sigma_m"),
         position_cov_ne_m2=cols("position_cov_ne_m2"),
+        source=np.array([e.source for e in valid], dtype=object),
+        gnss_age_s=col("gnss_age_s"),
+        gnss_fused=np.array([e.gnss_fused for e in valid], np.int64),
+        gnss_rejected=np.array([e.gnss_rejected for e in valid], np.int64),
     )
 
 
@@ -99,26 +115,37 @@ class Navigator:
         self.counters = counters or Counters()
         self._sensor = SensorHeading()
         self._ahrs = AhrsHeading(spec.sample_rate_hz) if settings.heading == "ahrs" else None
+        self.spec_window_s = spec.window_s
         self._model = models.label if models is not None else ""
         self._vector = models is not None and models.vector
-        if self._vector:
-            assert models is not None
-            self._dr: DeadReckoning = VectorDeadReckoning(
-                settings.truth_alignment_s, spec.window_s, settings.vector, models.up_offset
-            )
-        else:
-            self._dr = DeadReckoning(settings.truth_alignment_s, spec.window_s)
+        self._nav = settings.navigation
+        # A vertical flight's up rate may be biased (a steady climb is hardly visible in 1 s of IMU data).
+        vertical = models is not None and models.trajectory == "vertical"
+        self.filter = NavigationFilter(settings.navigation, self.counters, up_rate=vertical)
+        self._last_rel_deg = 0.0
         self._max_epoch_m = settings.limits.max_epoch_m
 
-    def add_truth(self, t_s: float, north_m: float, east_m: float, down_m: float) -> None:
-        """One GNSS fix at ``t_s`` on the IMU time base (the tracker places it)."""
-        self._dr.add_truth(t_s, north_m, east_m, down_m)
+    def add_truth(
+        self,
+        t_s: float,
+        north_m: float,
+        east_m: float,
+        down_m: float,
+        sigma_h_m: float = math.nan,
+        sigma_v_m: float = math.nan,
+    ) -> None:
+        """One GNSS fix at ``t_s`` on the IMU time base (the tracker places it), with its own 1-sigma if
+        it says (NaN: the filter's default)."""
+        self.filter.add_fix(t_s, north_m, east_m, down_m, sigma_h_m, sigma_v_m)
 
     def _relative_heading(self, c: ClosedEpoch, problems: list[str]) -> float:
-        """The epoch's heading relative to the start (NaN, noted in ``problems``, when none is known)."""
+        """The epoch's heading relative to the start; when none is known (noted in ``problems``), the last
+        one held."""
         rel = self._heading_of(c)
         if not math.isfinite(rel):
             problems.append("no orientation: heading held")
+            return self._last_rel_deg
+        self._last_rel_deg = rel
         return rel
 
     def _heading_of(self, c: ClosedEpoch) -> float:
@@ -142,15 +169,15 @@ class Navigator:
 
     def _no_estimate(self, c: ClosedEpoch, problems: list[str]) -> Estimate:
         self.counters.epochs_without_imu += 1
-        dr = self._dr
+        f = self.filter
         return Estimate(
             drone_id=c.drone_id,
             epoch=c.epoch,
             epoch_start_s=c.start_s,
             window_end_ns=0,
-            north_m=dr.north_m,
-            east_m=dr.east_m,
-            down_m=dr.down_m,
+            north_m=float(f.x[0]),
+            east_m=float(f.x[1]),
+            down_m=f.down_m,
             delta_distance_m=0.0,
             delta_height_m=0.0,
             heading_deg=math.nan,
@@ -179,13 +206,33 @@ class Navigator:
         )
 
     def _stepped(
-        self, c: ClosedEpoch, problems: list[str], streamed: bool, step: Any, **values: object
+        self,
+        c: ClosedEpoch,
+        problems: list[str],
+        streamed: bool,
+        snap: Snapshot,
+        rel_deg: float,
+        **values: object,
     ) -> Estimate:
-        """The estimate at a dead-reckoning step's position (either path's step: north, east, down)."""
-        if step.status != "aligned":
-            problems.append(step.status)
+        """The estimate at the filter's state after the epoch (either path)."""
         return self._estimate(
-            c, problems, streamed, north_m=step.north_m, east_m=step.east_m, down_m=step.down_m, **values
+            c,
+            problems,
+            streamed,
+            north_m=snap.north_m,
+            east_m=snap.east_m,
+            down_m=snap.down_m,
+            heading_deg=wrap_deg(rel_deg + math.degrees(snap.angle_rad)),
+            position_sigma_m=snap.sigma_m,
+            position_cov_ne_m2=snap.cov_ne_m2,
+            source=snap.source,
+            gnss_age_s=snap.gnss_age_s,
+            gnss_fused=snap.gnss_fused,
+            gnss_rejected=snap.gnss_rejected,
+            scale=snap.scale,
+            angle_deg=(math.degrees(snap.angle_rad) + 180.0) % 360.0 - 180.0,
+            reset_counter=snap.reset_counter,
+            **values,
         )
 
     def finish(self, c: ClosedEpoch, distance_m: float, height_m: float, streamed: bool = False) -> Estimate:
@@ -199,15 +246,12 @@ class Navigator:
         if not c.ids:
             return self._no_estimate(c, problems)
         rel = self._relative_heading(c, problems)
-        step = self._dr.step(c.start_s, distance_m, height_m, rel, self._sensor.reference_deg)
+        end_s = c.start_s + self.spec_window_s
+        motion = distance_motion(c.start_s, end_s, distance_m, height_m, rel, self._nav)
+        snap = self.filter.step(motion, self._sensor.reference_deg)
+        # delta_height_m stays the height model's own (the position moves by it plus the up-rate bias).
         return self._stepped(
-            c,
-            problems,
-            streamed,
-            step,
-            delta_distance_m=distance_m,
-            delta_height_m=height_m,
-            heading_deg=wrap_deg(step.heading_deg),
+            c, problems, streamed, snap, rel, delta_distance_m=distance_m, delta_height_m=height_m
         )
 
     def finish_vector(
@@ -215,7 +259,6 @@ class Navigator:
     ) -> Estimate:
         """The epoch's heading and dead-reckoning step, given the displacement model's 6 outputs (and the
         height model's output, the up axis on vertical flights)."""
-        assert isinstance(self._dr, VectorDeadReckoning), "a navigator of the scalar path"
         forward, left, up, *log_var = (float(v) for v in vector)
         if height_m is not None:
             up = float(height_m)
@@ -235,19 +278,21 @@ class Navigator:
             return self._no_estimate(c, problems)
         rel = self._relative_heading(c, problems)
         variances = (sigma[0] ** 2, sigma[1] ** 2, sigma[2] ** 2)
-        step = self._dr.step_vector(c.start_s, forward, left, up, variances, rel, self._sensor.reference_deg)
+        end_s = c.start_s + self.spec_window_s
+        motion = vector_motion(
+            c.start_s, end_s, forward, left, up, variances, rel, self._nav.model_variance_scale
+        )
+        snap = self.filter.step(motion, self._sensor.reference_deg)
         return self._stepped(
             c,
             problems,
             streamed,
-            step,
+            snap,
+            rel,
             delta_distance_m=math.hypot(forward, left),
-            delta_height_m=step.up_m,
-            heading_deg=step.heading_deg,
+            delta_height_m=snap.up_m,
             delta_forward_m=forward,
             delta_left_m=left,
             delta_up_m=up,
             delta_sigma_m=sigma,
-            position_sigma_m=step.sigma_m,
-            position_cov_ne_m2=step.cov_ne_m2,
         )
