@@ -1,9 +1,10 @@
 """`runtime` console script: streaming dead reckoning over Zenoh (and its subcommands).
 
-    runtime --models models/ --mode rda [--replay data/flights/horizontal/path_04.mcap [--speed X | --max]]
+    runtime --models models/ --mode rda [--replay data/flights/horizontal/path_04.mcap [--speed X | --max]
+            [--gnss-window S] [--gnss-outage A:B ...]]
     runtime --models models/ --mode rda --drone '*'     (a fleet: every drone on the network)
     runtime --models models/ --mode rda --drone 'east-*' --zenoh-mode client --connect tcp/ROUTER:7447
-    runtime replay LOG.mcap [--drone ID ...] [--speed X | --max]
+    runtime replay LOG.mcap [--drone ID ...] [--speed X | --max] [--gnss-window S] [--gnss-outage A:B ...]
     runtime router [--listen ENDPOINT] [--zenoh-config FILE]    (a Zenoh router, for machines without zenohd)
     runtime bench [--quick] [--out reports/bench.json]
     runtime bridge --drone ID --sensor 1=MAC ... --sensor 4=MAC [--record FILE.mcap]   (Xsens DOTs over BLE)
@@ -42,7 +43,7 @@ COMMAND_MODULES = (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from runtime.edge.replay_command import add_speed_options
+    from runtime.edge.replay_command import add_gnss_options, add_speed_options
 
     parser = argparse.ArgumentParser(
         prog="runtime",
@@ -175,6 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="replay this flight log in the same process, then print the summary against truth",
     )
     add_speed_options(parser)
+    add_gnss_options(parser)
     zenoh_options(parser)
     parser.set_defaults(run=run_main)
     # prog: the subcommands' usage starts "runtime NAME", not with the custom usage above.
@@ -187,7 +189,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_main(args: argparse.Namespace) -> int:
+    from runtime.edge.replay_command import gnss_plan
     from runtime.edge.service import run_service
+
+    if gnss_plan(args) is not None and args.replay is None:
+        raise QuadnetError(
+            "--gnss-window and --gnss-outage choose a replay's fixes: give --replay LOG.mcap too"
+        )
 
     run = RunSettings(
         models_dir=args.models,
@@ -207,6 +215,7 @@ def run_main(args: argparse.Namespace) -> int:
             drone_id=DEFAULTS.replay.drone_id if "*" in args.drone else args.drone,
             speed=args.speed,
             max_speed=args.max_speed,
+            gnss=gnss_plan(args),
         ),
         quiet=args.quiet,
         diagnostics=args.diagnostics,

@@ -1,4 +1,4 @@
-"""The displacement path: its labels and frame, the dead reckoning that rotates them back, the shipped
+"""The displacement path: its labels and frame, the navigation filter that rotates them back, the shipped
 model's manifest entry, and the runtime on it (offline and through its entry point over loopback Zenoh),
 beside the scalar path that ``--model distance`` keeps."""
 
@@ -8,6 +8,7 @@ import json
 import math
 import re
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,10 +23,11 @@ from runtime.core.timebase import truth_times_s
 from runtime.core.windows import DEFAULT_WINDOW
 from runtime.edge.codec import to_message
 from runtime.edge.inference import load_models
-from runtime.edge.position import DeadReckoning
+from runtime.edge.navigation.distance import distance_motion
+from runtime.edge.navigation.displacement import vector_motion
+from runtime.edge.navigation.state import NavigationFilter
 from runtime.edge.runner import run_log_detailed, settings_for_log, summarize
-from runtime.edge.settings import VectorSettings
-from runtime.edge.vector_position import VectorDeadReckoning
+from runtime.edge.settings import DEFAULTS, NavigationSettings
 from runtime.flightlog import read_flight
 
 VERTICAL_09 = FLIGHTS / "vertical" / "path_09.mcap"
@@ -56,36 +58,45 @@ def test_the_labels_rotate_back_to_the_truth_displacements(path: Path) -> None:
     np.testing.assert_allclose(np.hypot(labels.forward_m, labels.left_m)[ok], np.hypot(north, east)[ok])
 
 
-def _perfect_run(log, dr, vector: bool) -> float:
-    """Dead-reckon a flight with its own perfect labels (vectors, or their norms along the heading), the
-    truth fed as the tracker feeds it (on the IMU clock); returns the final planar error, m."""
+def _perfect_run(log, vector: bool, fixes_s: float = 5.0) -> float:
+    """Dead-reckon a flight with its own perfect labels (vectors, or their norms along the heading) through
+    the navigation filter, the truth of the first ``fixes_s`` seconds fed as the tracker feeds it (on the IMU
+    clock, exact fixes); returns the final planar error, m."""
+    nav = NavigationFilter(replace(DEFAULTS.tracker.navigation, scale_prior_sigma=0.0))
     offset = log.imu_to_truth_offset_s
     truth, t_truth = log.truth, truth_times_s(log)
-    for t, n, e, d in zip(t_truth + offset, truth.north_m, truth.east_m, truth.down_m, strict=True):
-        dr.add_truth(float(t), float(n), float(e), float(d))
+    fixes = [
+        (float(t), float(n), float(e), float(d))
+        for t, n, e, d in zip(t_truth + offset, truth.north_m, truth.east_m, truth.down_m, strict=True)
+        if t - offset < fixes_s
+    ]
     labels = displacement_labels(log, np.arange(int(t_truth[-1]), dtype=float))
     ok = np.isfinite(labels.forward_m)
     first, last = int(np.flatnonzero(ok)[0]), int(np.flatnonzero(ok)[-1])
     assert first <= 1 and ok[first : last + 1].all()  # epoch 0 may start before the truth (the offset)
     for k in range(first, last + 1):
+        for fix in [f for f in fixes if f[0] <= k + 1.0]:
+            nav.add_fix(*fix, 0.01, 0.01)
+            fixes.remove(fix)
         f, left, up, psi = labels.forward_m[k], labels.left_m[k], labels.up_m[k], labels.heading_deg[k]
         if vector:
-            dr.step_vector(float(k), f, left, up, (0.01, 0.01, 0.01), psi, 0.0)
+            motion = vector_motion(float(k), k + 1.0, f, left, up, (0.01, 0.01, 0.01), psi, 1.0)
         else:
-            dr.step(float(k), math.hypot(f, left), up, psi, 0.0)
+            motion = distance_motion(float(k), k + 1.0, math.hypot(f, left), up, psi, NavigationSettings())
+        snap = nav.step(motion, 0.0)
     end = last + 1.0 - offset  # the last epoch's end on the truth clock
     want_n, want_e = np.interp(end, t_truth, truth.north_m), np.interp(end, t_truth, truth.east_m)
-    return math.hypot(dr.north_m - want_n, dr.east_m - want_e)
+    return math.hypot(snap.north_m - want_n, snap.east_m - want_e)
 
 
 def test_perfect_vectors_end_on_the_truth_where_perfect_distances_cannot() -> None:
     """The design's floor (the study's section 1): perfect vectors in the label frame, rotated back by the
-    runtime's dead reckoning with its 5 s alignment, end on the truth; perfect scalar distances laid along
-    the same heading do not (the nose is not the course)."""
+    runtime's navigation filter calibrated on the first 5 s of fixes, end on the truth; perfect scalar
+    distances laid along the same heading do not (the nose is not the course)."""
     log = read_flight(need_flight(HORIZONTAL_04))
-    vector = _perfect_run(log, VectorDeadReckoning(5.0, 1.0, VectorSettings(), up_offset=False), vector=True)
-    scalar = _perfect_run(log, DeadReckoning(5.0, 1.0), vector=False)
-    assert vector < 1e-6  # measured 3e-14 m
+    vector = _perfect_run(log, vector=True)
+    scalar = _perfect_run(log, vector=False)
+    assert vector < 0.1  # measured 0.06 m (the last fix, moved to its epoch's end along a straight line)
     assert scalar > 10.0  # measured 15.7 m (12.7% of the 124 m flown)
 
 
@@ -143,10 +154,15 @@ def test_the_estimates_carry_the_vector_its_sigma_and_the_model_names(vertical_r
     assert msg.HasField("delta_forward_m") and msg.model == "any-displacement,vertical-height"
     assert msg.delta_forward_m == pytest.approx(last.delta_forward_m)
     assert msg.delta_distance_m == pytest.approx(math.hypot(last.delta_forward_m, last.delta_left_m))
-    # The up axis comes from the height model; the position moves by it plus the 5 s up-rate offset.
+    # The up axis comes from the height model; the position moves by it plus the filter's up-rate bias.
     assert msg.delta_up_m == pytest.approx(last.delta_up_m) and msg.delta_height_m != msg.delta_up_m
     assert min(msg.delta_sigma_m.x, msg.delta_sigma_m.y, msg.delta_sigma_m.z) > 0
-    # The position's uncertainty grows from the alignment on.
+    # The filter's fields: dead reckoning since the fixes of the first 5 s (a dataset replay's default).
+    assert msg.source == "dead_reckoning" and msg.gnss_age_s > 20 and msg.gnss_rejected == 0
+    assert 0.5 < msg.scale < 2 and -180 < msg.angle_deg <= 180 and msg.reset_counter == 0
+    assert msg.position_cov_ne_m2 == pytest.approx(last.position_cov_ne_m2[1])
+    assert msg.heading_deg == pytest.approx((last.heading_deg - msg.angle_deg + msg.angle_deg) % 360)
+    # The position's uncertainty grows once the fixes stop.
     aligned = [e for e in valid if e.epoch_start_s >= 5.0]
     planar = [math.hypot(e.position_sigma_m[0], e.position_sigma_m[1]) for e in aligned]
     assert planar[-1] > planar[0] > 0 and aligned[-1].position_sigma_m[2] > aligned[0].position_sigma_m[2]
@@ -163,12 +179,13 @@ def test_the_streaming_pair_and_the_whole_graph_agree(vertical_run) -> None:
         assert a.delta_sigma_m == pytest.approx(b.delta_sigma_m, abs=1e-4)
 
 
-def test_the_scalar_path_carries_no_vector() -> None:
+def test_the_scalar_path_carries_no_vector_but_the_filters_fields() -> None:
     log = need_flight(HORIZONTAL_04)
     result = run_log_detailed(log, need_displacement_models(), "rda", model="distance")
     msg = to_message(result.estimates[-1], 1)
     assert not msg.HasField("delta_forward_m") and msg.model == "horizontal-distance"
     assert summarize(log, result).within_1sigma is None
+    assert msg.source == "dead_reckoning" and msg.HasField("scale") and msg.position_sigma_m.x > 0
 
 
 def _summary(lines: list[str]) -> dict[str, float]:
@@ -203,9 +220,7 @@ def test_the_runtime_prints_the_paths_summary(model: str | None) -> None:
         assert "within" not in got
 
 
-def test_settings_for_the_vector_path_are_checked() -> None:
-    with pytest.raises(QuadnetError, match="shares"):
-        VectorSettings(scale_share=1.5)
+def test_settings_for_the_navigation_filter_come_with_the_tracker_settings() -> None:
     with pytest.raises(QuadnetError, match="scale_min"):
-        VectorSettings(scale_min=1.2)
-    assert settings_for_log({}).vector == VectorSettings()
+        NavigationSettings(scale_min=1.2)
+    assert settings_for_log({}).navigation == NavigationSettings()

@@ -21,7 +21,7 @@ from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuSample
 from runtime.core.timebase import truth_sensor_time_us
 from runtime.core.topics import TRUTH_TOPIC, imu_id_from_topic
 from runtime.edge.inference import ModelSet, load_models
-from runtime.edge.navigator import Estimate
+from runtime.edge.navigation.navigator import Estimate
 from runtime.edge.runner import OfflinePipeline, settings_for_log
 from runtime.flightlog import iter_messages, read_flight_meta
 

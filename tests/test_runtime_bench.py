@@ -38,7 +38,7 @@ from runtime.core.windows import imu_window
 from runtime.edge.diagnostics import DROP_REASONS, STAGES
 from runtime.edge.inference import Inference, load_models
 from runtime.edge.lookahead import build_prefix, complete_window
-from runtime.edge.navigator import Navigator
+from runtime.edge.navigation.navigator import Navigator
 from runtime.edge.ringbuffer import ImuRing
 from runtime.edge.runner import OfflinePipeline, run_log_detailed, settings_for_log
 from runtime.edge.settings import ZenohSettings

@@ -14,7 +14,7 @@ import pytest
 from proto.quadnet.v1.messages_pb2 import ImuSample, Vector3
 from runtime.core.windows import WindowSpec, epoch_outputs
 from runtime.edge.codec import Decoder
-from runtime.edge.navigator import Estimate, Navigator
+from runtime.edge.navigation.navigator import Estimate, Navigator
 from runtime.edge.settings import DEFAULTS, TrackerSettings
 from runtime.edge.tracker import ClosedEpoch, Tracker
 

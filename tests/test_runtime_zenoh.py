@@ -31,7 +31,7 @@ from _runtime_support import (
 from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuSample, PositionEstimate, Vector3
 from runtime.core.topics import imu_id_from_topic, key
 from runtime.edge.inference import load_models
-from runtime.edge.navigator import Estimate
+from runtime.edge.navigation.navigator import Estimate
 from runtime.edge.runner import run_log_detailed, settings_for_log
 from runtime.edge.settings import ZenohSettings
 from runtime.edge.transport import encoding_of, free_port, open_session, plan_session

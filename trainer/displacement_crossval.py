@@ -77,13 +77,15 @@ def train_scalar(
 
 def run_fold(held: dict[str, list[int]], paths: dict[str, list[int]], args, cache: dict) -> dict[str, Any]:
     from runtime.core.manifest import write_manifest
-    from trainer.displacement_report import both_paths, flight_row
     from trainer.displacement_run import RUN, JointSplit, train_joint
     from trainer.export import export_run
     from trainer.recipe import displacement_recipe
 
     fold_dir = Path(args.runs) / "crossval" / DISPLACEMENT / fold_tag(held)
     models_dir = fold_dir / "models"
+    if (models_dir / "manifest.json").is_file():
+        print(f"crossval {DISPLACEMENT}: reusing the fold's models in {models_dir}", file=sys.stderr)
+        return evaluate_fold(held, models_dir, args, None)
     t0 = time.perf_counter()
     base = displacement_recipe(args.config, args.seed)
     split = JointSplit(
@@ -111,6 +113,17 @@ def run_fold(held: dict[str, list[int]], paths: dict[str, list[int]], args, cach
     for run_dir in run_dirs:
         entries += export_run(run_dir, models_dir, args.flights, False, args.command_line)
     write_manifest(models_dir, entries)
+    return evaluate_fold(held, models_dir, args, round(t_train, 1))
+
+
+def evaluate_fold(
+    held: dict[str, list[int]], models_dir: Path, args, train_s: float | None
+) -> dict[str, Any]:
+    """Every held-out flight of a fold through the runtime with the fold's models: both paths, and the GNSS
+    protocols (``trainer.protocols``)."""
+    from trainer.displacement_report import both_paths, flight_row
+
+    t0 = time.perf_counter()
     flights = []
     for folder, held_out in held.items():
         for p in held_out:
@@ -122,7 +135,7 @@ def run_fold(held: dict[str, list[int]], paths: dict[str, list[int]], args, cach
         "held_out": held,
         "models": str(models_dir),
         "flights": flights,
-        "seconds": {"train": round(t_train, 1), "total": round(time.perf_counter() - t0, 1)},
+        "seconds": {"train": train_s, "evaluate": round(time.perf_counter() - t0, 1)},
     }
 
 
@@ -171,7 +184,7 @@ def run(args: argparse.Namespace) -> int:
         "epochs": displacement_recipe(args.config, args.seed).train.max_epochs,
         "config": args.config,
         "command": args.command_line,
-        "seconds": sum(f["seconds"]["total"] for f in results),
+        "seconds": sum((f["seconds"].get("train") or 0) + f["seconds"]["evaluate"] for f in results),
         "folds": results,
     }
     lines = crossval_section(result)

@@ -122,6 +122,15 @@ class FixSchedule:
         return 0.0, 0.0
 
 
+def plan_for_log(meta: dict, plan: GnssPlan | None = None) -> GnssPlan:
+    """The fixes a replay of a log publishes: ``plan``, else for an imported dataset log (its metadata has
+    no ``recorded_by``) its first 5 s (protocol A), for a recording every fix it holds (what the live run
+    had)."""
+    if plan is not None:
+        return plan
+    return GnssPlan() if "recorded_by" in meta else GnssPlan(window_s=DATASET_GNSS_WINDOW_S)
+
+
 def protocol_plan(name: str, duration_s: float) -> GnssPlan:
     """The plan of protocol ``name`` (A-D) on a flight lasting ``duration_s`` seconds."""
     if name == "A":

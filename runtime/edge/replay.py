@@ -28,6 +28,7 @@ from google.protobuf.message import DecodeError
 
 from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuSample, PositionEstimate
 from runtime.core.errors import QuadnetError
+from runtime.core.protocols import FixSchedule, GnssPlan, plan_for_log
 from runtime.core.timebase import truth_sensor_time_us
 from runtime.core.topics import POSITION_TOPIC, TRUTH_TOPIC, imu_id_from_topic, key, schema_name
 from runtime.edge.settings import ReplaySettings
@@ -106,8 +107,10 @@ class _Script:
     loop_ns: int  # a loop's length: the log's span plus one IMU sample period
 
     @classmethod
-    def load(cls, log_path: str | Path, topics: list[str]) -> _Script:
+    def load(cls, log_path: str | Path, topics: list[str], gnss: GnssPlan | None = None) -> _Script:
+        """``gnss``: the fixes to publish (``runtime.core.protocols``; None: every fix of the log)."""
         index = {t: i for i, t in enumerate(topics)}
+        schedule = FixSchedule(gnss or GnssPlan())
         topic_index, log_time_ns, base, sensor_time_us = [], [], [], []
         imu_times: list[int] = []
         meta = read_flight_meta(log_path)
@@ -117,7 +120,13 @@ class _Script:
         for message in iter_messages(log_path, topics):
             msg = message.message
             msg.timestamp_ns = 0
+            schedule.start(message.log_time_ns)
             if message.topic == TRUTH_TOPIC:
+                offset = schedule.fix(message.log_time_ns)
+                if offset is None:
+                    continue
+                msg.north_m += offset[0]
+                msg.east_m += offset[1]
                 if "sensor_time_us" in msg.DESCRIPTOR.fields_by_name and msg.HasField("sensor_time_us"):
                     sensor_time_us.append(int(msg.sensor_time_us))
                     msg.ClearField("sensor_time_us")
@@ -160,7 +169,7 @@ def replay_log(
     for d in drones:
         replace(settings, drone_id=d)  # the same rules for every drone id
     topics = replay_topics(log_path)
-    script = _Script.load(log_path, topics)
+    script = _Script.load(log_path, topics, plan_for_log(read_flight_meta(log_path), settings.gnss))
     truth = topics.index(TRUTH_TOPIC) if TRUTH_TOPIC in topics else -1
     publishers = [
         [
@@ -271,6 +280,8 @@ def _play(
             stamp = time_ns()
             topic = topic_index[j]
             if topic == truth:
+                if loop:  # a loop's fixes would be the first flight's positions again
+                    continue
                 truth_stamp.timestamp_ns = stamp
                 if sensor_us[j] >= 0:
                     truth_stamp.sensor_time_us = (sensor_us[j] + shift_us) % wrap

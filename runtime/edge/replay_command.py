@@ -8,6 +8,8 @@ import threading
 from dataclasses import replace
 from pathlib import Path
 
+from runtime.core.errors import QuadnetError
+from runtime.core.protocols import DATASET_GNSS_WINDOW_S, GnssPlan, parse_outage
 from runtime.edge.arguments import zenoh_options, zenoh_settings
 from runtime.edge.process import exit_status, stop_on_signals
 from runtime.edge.replay import replay_log, replay_topics
@@ -29,6 +31,40 @@ def add_speed_options(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_gnss_options(parser: argparse.ArgumentParser) -> None:
+    """Which of the log's GNSS fixes (its truth) the replay publishes (``runtime.core.protocols``)."""
+    parser.add_argument(
+        "--gnss-window",
+        metavar="S",
+        default=None,
+        help="publish the log's fixes of its first S seconds only, 'all' for every one (default: a dataset "
+        f"log's first {DATASET_GNSS_WINDOW_S:g} s, a recording's every fix)",
+    )
+    parser.add_argument(
+        "--gnss-outage",
+        action="append",
+        metavar="A:B",
+        default=[],
+        help="drop the fixes from A to B seconds into the flight (repeatable; then the window defaults to "
+        "every fix)",
+    )
+
+
+def gnss_plan(args: argparse.Namespace) -> GnssPlan | None:
+    """The plan the options give; None where they give none (the log's default)."""
+    if args.gnss_window is None and not args.gnss_outage:
+        return None
+    window = None
+    if args.gnss_window is not None and args.gnss_window != "all":
+        try:
+            window = float(args.gnss_window)
+        except ValueError:
+            raise QuadnetError(
+                f"--gnss-window {args.gnss_window!r}: give seconds (e.g. 20) or 'all'"
+            ) from None
+    return GnssPlan(window_s=window, outages=tuple(parse_outage(t) for t in args.gnss_outage))
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "replay",
@@ -47,6 +83,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help=f"drone id in the key expressions (repeatable; default {DEFAULTS.replay.drone_id})",
     )
     add_speed_options(parser)
+    add_gnss_options(parser)
     parser.add_argument(
         "--stagger-s",
         type=float,
@@ -98,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
         start_at_unix_s=args.start_at,
         duration_s=args.duration_s,
         give_up_late_s=args.give_up_late_s,
+        gnss=gnss_plan(args),
     )
     replay_topics(args.log)  # a bad log fails before the session opens
     plan = plan_session(zenoh_settings(args))

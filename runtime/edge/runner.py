@@ -5,7 +5,7 @@ real time), one at a time through the decoder and the tracker, and whatever the 
 through the inference stage and the navigator at once, as a live worker does at the end of each batch. So
 this gives the live runtime's estimates on the same log. The trainer uses it for its full-trajectory
 figures. Which GNSS fixes it feeds is a ``runtime.core.protocols.GnssPlan``, as ``runtime replay`` would
-publish them (``gnss_plan_for_log``: a dataset log's first 5 s, a recording's every fix).
+publish them (``runtime.core.protocols.plan_for_log``: a dataset log's first 5 s, a recording's every fix).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from typing import Any
 
 from runtime.core.errors import QuadnetError
 from runtime.core.manifest import ANY_TRAJECTORY, TRAJECTORIES
-from runtime.core.protocols import DATASET_GNSS_WINDOW_S, FixSchedule, GnssPlan
+from runtime.core.protocols import FixSchedule, GnssPlan, plan_for_log
 from runtime.core.scoring import Summary, evaluate
 from runtime.core.timebase import truth_sensor_time_us
 from runtime.core.topics import TRUTH_TOPIC, imu_id_from_topic
@@ -56,14 +56,6 @@ def trajectory_of(meta: dict) -> str | None:
             "pass --trajectory"
         )
     return value
-
-
-def gnss_plan_for_log(meta: dict, plan: GnssPlan | None = None) -> GnssPlan:
-    """The fixes a replay of the log publishes: ``plan``, else for an imported dataset log its first 5 s (the
-    dataset's protocol), for a recording every fix it holds (what the live run had)."""
-    if plan is not None:
-        return plan
-    return GnssPlan() if "recorded_by" in meta else GnssPlan(window_s=DATASET_GNSS_WINDOW_S)
 
 
 def settings_for_log(
@@ -129,7 +121,7 @@ def run_log_detailed(
 ) -> RunResult:
     """Every epoch's estimate of a flight log (``models``: a loaded ModelSet, or the models directory and
     ``model`` the path to load from it: None the runtime's default; ``gnss``: the fixes fed, as
-    ``gnss_plan_for_log``)."""
+    ``runtime.core.protocols.plan_for_log``)."""
     meta = read_flight_meta(log_path)
     if not isinstance(models, ModelSet):
         models = load_models(models, trajectory_of(meta), precision, model=model)
@@ -139,7 +131,7 @@ def run_log_detailed(
     # As a replay stamps an imported flight's fixes (runtime.edge.replay): on the sensor clock.
     imported = "recorded_by" not in meta
     offset_s = float(meta.get("imu_to_truth_offset_s", 0.0))
-    plan = gnss_plan_for_log(meta, gnss)
+    plan = plan_for_log(meta, gnss)
     schedule = FixSchedule(plan)
     for message in iter_messages(log_path):
         schedule.start(message.log_time_ns)
@@ -228,11 +220,11 @@ def capture_log(
 def navigate(
     capture: Capture, gnss: GnssPlan | None = None, settings: TrackerSettings | None = None
 ) -> RunResult:
-    """The run of a captured log with the plan's fixes (default ``gnss_plan_for_log``) through a fresh
+    """The run of a captured log with the plan's fixes (default ``runtime.core.protocols.plan_for_log``) through a fresh
     navigator (``settings``: default the capture's)."""
     assert capture.models is not None
     settings = settings or capture.settings
-    plan = gnss_plan_for_log(capture.meta, gnss)
+    plan = plan_for_log(capture.meta, gnss)
     schedule = FixSchedule(plan)
     schedule.start(capture.log_start_ns)
     counters = Counters()

@@ -14,6 +14,7 @@ from runtime.core.errors import QuadnetError
 from runtime.core.frames import GeodeticOrigin
 from runtime.core.labels import DISPLACEMENT
 from runtime.core.manifest import PRECISIONS, TRAJECTORIES
+from runtime.core.protocols import GnssPlan
 from runtime.core.windows import MODES
 
 HEADINGS = ("sensor", "ahrs")
@@ -69,7 +70,7 @@ class NavigationSettings:
     # A fix without its own accuracy (GroundTruth.horizontal_sigma_m / vertical_sigma_m): this 1-sigma, m.
     default_fix_sigma_m: float = 0.5
     default_fix_vertical_sigma_m: float = 0.5
-    # "gnss" while the last fused fix is at most this old (a 1 Hz receiver's fix may land just after an
+    # "gnss" while a fix was fused at most this long ago (a 1 Hz receiver's fix may land just after an
     # epoch's close), then "dead_reckoning".
     gnss_timeout_s: float = 1.5
     # A fix is fused at the close of the epoch it falls in, moved to the epoch's end by the displacement
@@ -263,6 +264,9 @@ class ReplaySettings:
     # A timed replay this far behind its schedule gives up (a benchmark's publisher that cannot offer
     # the load, or a subscriber holding it back); None: never.
     give_up_late_s: float | None = None
+    # Which of the log's GNSS fixes (truth) it publishes (--gnss-window, --gnss-outage); None: a dataset
+    # log's first 5 s, a recording's every fix (``runtime.core.protocols.plan_for_log``).
+    gnss: GnssPlan | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed) and self.speed > 0):

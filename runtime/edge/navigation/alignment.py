@@ -60,8 +60,17 @@ class Alignment:
         self._var = 0.0  # sum of the epochs' per-axis planar variance
         self._var_up = 0.0
         self._window_s = 0.0
+        self._latest: tuple[float, float, float, float, float, float] | None = None
 
-    def add_fix(self, t_s: float, north_m: float, east_m: float, down_m: float) -> None:
+    def latest_fix(self) -> tuple[float, float, float, float, float, float] | None:
+        """The latest fix in (as buffered: time, north, east, down and its variances)."""
+        return self._latest
+
+    def add_fix(
+        self, t_s: float, north_m: float, east_m: float, down_m: float, var_h: float, var_v: float
+    ) -> None:
+        if not self._latest or t_s >= self._latest[0]:
+            self._latest = (t_s, north_m, east_m, down_m, var_h, var_v)
         i = bisect.bisect_right(self._t, t_s)
         for col, v in ((self._t, t_s), (self._n, north_m), (self._e, east_m), (self._d, down_m)):
             col.insert(i, v)

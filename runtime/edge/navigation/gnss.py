@@ -2,8 +2,8 @@
 
 Fixes come at any rate (the dataset's at 10 Hz), late or out of order (each carries its time on the IMU
 clock); the filter's state is at each epoch's end. So every fix waits in a bounded buffer until the epoch
-it falls in closes, and is then moved to that epoch's end by the displacement the model gives for the rest
-of the epoch (and, for a fix that arrived after its own epoch closed, for the epochs since: up to
+it falls in closes, and is then moved to that epoch's end by the displacement the filter predicted for the
+rest of the epoch (and, for a fix that arrived after its own epoch closed, for the epochs since: up to
 ``fix_max_age_s``), its noise grown by that displacement's variance and a term for the path within an epoch
 not being straight. A fix older than that, or that far ahead of the clock, is stale (counted).
 
@@ -12,28 +12,32 @@ position, chi-square with 3 degrees of freedom on (north, east, down) against th
 plus its own, over ``gate_chi2``: rejected and counted. The epoch's accepted fixes are combined into one
 measurement, their weighted mean, whose noise is their mean noise, not a tenth of it: ten fixes a second from
 one receiver share their errors (and the model's displacement they were moved by), and fusing them as
-independent makes a filter over-confident. Before the filter has a position, the first epoch's fixes are
-checked against their own median instead (one spoofed fix cannot anchor the flight).
+independent makes a filter over-confident. Before the filter is calibrated (its angle may be anything then),
+each epoch's fixes are checked against their own median instead (one spoofed fix cannot anchor the flight).
 
 When every fix of ``reset_after_epochs`` epochs in a row is rejected but they agree among themselves (they
 move as the model says the drone moves), it is the filter that is off: the position is re-anchored on them
 (a reset, as EKF2 resets to GNSS), and ``reset_counter`` bumped.
+
+Plain Python floats throughout: a handful of fixes an epoch, where numpy's per-call cost would dominate.
 """
 
 from __future__ import annotations
 
+import collections
 from dataclasses import dataclass
-
-import numpy as np
-
-from runtime.edge.settings import NavigationSettings
 
 _EPS_S = 1e-6
 # The chi-square (2 dof) within which rejected fixes of successive epochs agree among themselves (99.9%).
 _CONSISTENT_CHI2 = 13.8
 
+# A fix as buffered: (t s, north, east, down, horizontal variance, vertical variance).
+Fix = tuple[float, float, float, float, float, float]
+# A moved fix: (north, east, down, r_nn, r_ne, r_ee, r_dd, t): at the epoch's end, with its noise.
+Moved = tuple[float, float, float, float, float, float, float, float]
 
-@dataclass(frozen=True)
+
+@dataclass(frozen=True, slots=True)
 class Measurement:
     """An epoch's fixes combined at its end: position and noise, plus what went into it."""
 
@@ -49,141 +53,149 @@ class Measurement:
 
 
 class FixBuffer:
-    """Fixes waiting for their epoch (preallocated; when full the oldest arrival goes)."""
+    """Fixes waiting for their epoch (bounded: when full, the oldest arrival goes)."""
 
     def __init__(self, capacity: int) -> None:
-        self.capacity = capacity
-        self.data = np.zeros((capacity, 6))  # t, north, east, down, var horizontal, var vertical
-        self.size = 0
+        self.fixes: collections.deque[Fix] = collections.deque(maxlen=capacity)
 
-    def add(self, row: tuple[float, float, float, float, float, float]) -> bool:
+    def add(self, fix: Fix) -> bool:
         """False when the buffer was full and its oldest fix went."""
-        full = self.size == self.capacity
-        if full:
-            self.data[:-1] = self.data[1:]
-            self.size -= 1
-        self.data[self.size] = row
-        self.size += 1
+        full = len(self.fixes) == self.fixes.maxlen
+        self.fixes.append(fix)
         return not full
 
-    def take(self, until_s: float) -> np.ndarray:
-        """The fixes at or before ``until_s``, out of the buffer (rows as stored)."""
-        live = self.data[: self.size]
-        due = live[:, 0] <= until_s + _EPS_S
-        if not due.any():
-            return live[:0]
-        taken = live[due].copy()
-        rest = live[~due]
-        self.data[: len(rest)] = rest
-        self.size = len(rest)
-        return taken
+    def take(self, until_s: float) -> list[Fix]:
+        """The fixes at or before ``until_s``, out of the buffer."""
+        fixes = self.fixes
+        limit = until_s + _EPS_S
+        if not fixes or min(f[0] for f in fixes) > limit:
+            return []
+        due = [f for f in fixes if f[0] <= limit]
+        rest = [f for f in fixes if f[0] > limit]
+        fixes.clear()
+        fixes.extend(rest)
+        return due
+
+
+# One epoch as the history keeps it: (start s, end s, step north, step east, q_nn, q_ne, q_ee, up, var_up,
+# the model's M north, east): the step is the calibration times M.
+Step = tuple[float, float, float, float, float, float, float, float, float, float, float]
 
 
 class EpochHistory:
-    """The last epochs' calibrated steps, to move a fix from its time to the current epoch's end."""
+    """The last epochs' predicted steps, to move a fix from its time to the current epoch's end."""
 
     def __init__(self, length: int) -> None:
-        self.length = length
-        self.t0 = np.full(length, np.inf)
-        self.t1 = np.full(length, np.inf)
-        self.step = np.zeros(length, complex)  # the planar step (north + i east)
-        self.q = np.zeros((length, 3))  # its covariance (nn, ne, ee)
-        self.up = np.zeros(length)  # the up the position moved by
-        self.var_up = np.zeros(length)
-        self._next = 0
+        self.steps: collections.deque[Step] = collections.deque(maxlen=length)
 
-    def push(
-        self, t0: float, t1: float, step: complex, q: tuple[float, float, float], up: float, var_up: float
-    ) -> None:
-        i = self._next
-        self.t0[i], self.t1[i], self.step[i] = t0, t1, step
-        self.q[i] = q
-        self.up[i], self.var_up[i] = up, var_up
-        self._next = (i + 1) % self.length
+    def push(self, step: Step) -> None:
+        self.steps.append(step)
 
-    def oldest_s(self) -> float:
-        finite = self.t0[np.isfinite(self.t0)]
-        return float(finite.min()) if finite.size else np.inf
+    @property
+    def start_s(self) -> float:
+        """The oldest epoch's start (a fix before it cannot be moved)."""
+        return self.steps[0][0] if self.steps else float("inf")
 
-    def shifts(self, t_s: np.ndarray, end_s: float, shift_sigma_mps: float) -> tuple[np.ndarray, ...]:
-        """For fixes at ``t_s``: the planar step to ``end_s`` and its covariance, the up step and its
-        variance (each epoch counted for the share of it after the fix)."""
-        with np.errstate(invalid="ignore", divide="ignore"):
-            span = self.t1 - self.t0
-            frac = (self.t1[None, :] - np.maximum(t_s[:, None], self.t0[None, :])) / span[None, :]
-        frac = np.where(np.isfinite(frac), np.clip(frac, 0.0, 1.0), 0.0)
-        step = frac @ self.step
-        q = frac @ self.q
-        extra = (shift_sigma_mps * (end_s - t_s)) ** 2
-        q[:, 0] += extra
-        q[:, 2] += extra
-        return step, q, frac @ self.up, frac @ self.var_up + extra
+    def recalibrate(self, gain: complex) -> None:
+        """The steps again with a new calibration (scale * exp(i angle))."""
+        self.steps = collections.deque(
+            (
+                (t0, t1, (gain * complex(mr, mi)).real, (gain * complex(mr, mi)).imag, *rest, mr, mi)
+                for t0, t1, _, _, *rest, mr, mi in self.steps
+            ),
+            maxlen=self.steps.maxlen,
+        )
 
-
-def moved_fixes(
-    rows: np.ndarray, history: EpochHistory, end_s: float, settings: NavigationSettings
-) -> tuple[np.ndarray, ...]:
-    """The fixes moved to ``end_s``: (north, east, down, r_nn, r_ne, r_ee, r_dd, t), one value per fix."""
-    t = rows[:, 0]
-    step, q, up, var_up = history.shifts(t, end_s, settings.fix_shift_sigma_mps)
-    north = rows[:, 1] + step.real
-    east = rows[:, 2] + step.imag
-    down = rows[:, 3] - up
-    return north, east, down, rows[:, 4] + q[:, 0], q[:, 1], rows[:, 4] + q[:, 2], rows[:, 5] + var_up, t
+    def move(self, fix: Fix, end_s: float, shift_sigma_mps: float) -> Moved:
+        """The fix moved to ``end_s`` by each epoch's step for the share of it after the fix, with the
+        steps' covariance (that share of it: conservative) and the path-not-straight term added."""
+        t, north, east, down, vh, vv = fix
+        sn = se = qnn = qne = qee = up = vup = 0.0
+        for t0, t1, dn, de, q_nn, q_ne, q_ee, du, v_up, _, _ in reversed(self.steps):
+            if t1 <= t:
+                break
+            span = t1 - t0
+            frac = 1.0 if t <= t0 else (t1 - t) / span if span > 0 else 0.0
+            sn += frac * dn
+            se += frac * de
+            qnn += frac * q_nn
+            qne += frac * q_ne
+            qee += frac * q_ee
+            up += frac * du
+            vup += frac * v_up
+        extra = shift_sigma_mps * (end_s - t)
+        extra *= extra
+        return (
+            north + sn,
+            east + se,
+            down - up,
+            vh + qnn + extra,
+            qne,
+            vh + qee + extra,
+            vv + vup + extra,
+            t,
+        )
 
 
 def chi2(
-    dn: np.ndarray,
-    de: np.ndarray,
-    dd: np.ndarray,
-    s_nn: np.ndarray,
-    s_ne: np.ndarray,
-    s_ee: np.ndarray,
-    s_dd: np.ndarray,
-) -> np.ndarray:
-    """Each innovation's chi-square against its covariance (planar 2x2, down apart)."""
+    m: Moved, ref_n: float, ref_e: float, ref_d: float, p_nn: float, p_ne: float, p_ee: float, p_dd: float
+) -> float:
+    """A moved fix's chi-square against a reference position with covariance (planar 2x2, down apart)."""
+    dn, de, dd = m[0] - ref_n, m[1] - ref_e, m[2] - ref_d
+    s_nn, s_ne, s_ee, s_dd = p_nn + m[3], p_ne + m[4], p_ee + m[5], p_dd + m[6]
     det = s_nn * s_ee - s_ne * s_ne
-    with np.errstate(invalid="ignore", divide="ignore"):
-        out = (s_ee * dn * dn - 2.0 * s_ne * dn * de + s_nn * de * de) / det + dd * dd / s_dd
-    return np.where(np.isfinite(out), out, np.inf)
+    if not (det > 0 and s_dd > 0):
+        return float("inf")
+    return (s_ee * dn * dn - 2.0 * s_ne * dn * de + s_nn * de * de) / det + dd * dd / s_dd
 
 
-def combine(moved: tuple[np.ndarray, ...], keep: np.ndarray) -> Measurement:
-    """The kept fixes as one measurement: weighted mean (weights: each fix's inverse noise), mean noise."""
-    north, east, down, r_nn, r_ne, r_ee, r_dd, t = (v[keep] for v in moved)
-    w = 1.0 / (0.5 * (r_nn + r_ee))
-    w /= w.sum()
-    wd = 1.0 / r_dd
-    wd /= wd.sum()
+def combine(moved: list[Moved]) -> Measurement:
+    """Fixes as one measurement: weighted mean (weights: each fix's inverse noise), mean noise."""
+    w_sum = wd_sum = 0.0
+    n = e = d = r_nn = r_ne = r_ee = r_dd = 0.0
+    latest = -float("inf")
+    for m in moved:
+        w = 2.0 / (m[3] + m[5])
+        wd = 1.0 / m[6]
+        w_sum += w
+        wd_sum += wd
+        n += w * m[0]
+        e += w * m[1]
+        r_nn += w * m[3]
+        r_ne += w * m[4]
+        r_ee += w * m[5]
+        d += wd * m[2]
+        r_dd += wd * m[6]
+        if m[7] > latest:
+            latest = m[7]
     return Measurement(
-        float(w @ north),
-        float(w @ east),
-        float(wd @ down),
-        float(w @ r_nn),
-        float(w @ r_ne),
-        float(w @ r_ee),
-        float(wd @ r_dd),
-        float(t.max()),
-        int(keep.sum()),
+        n / w_sum,
+        e / w_sum,
+        d / wd_sum,
+        r_nn / w_sum,
+        r_ne / w_sum,
+        r_ee / w_sum,
+        r_dd / wd_sum,
+        latest,
+        len(moved),
     )
 
 
-def consistent(run: list[tuple[Measurement, np.ndarray, tuple[float, float, float]]]) -> bool:
-    """Rejected measurements of successive epochs (each with its innovation and the epoch's step
-    covariance) that agree: each innovation within the chi-square of the last one, given both noises and
-    the steps between."""
-    last, last_nu, _ = run[-1]
-    q_between = np.zeros(3)
-    for m, nu, q in reversed(run[:-1]):
-        q_between += q
-        s_nn = m.r_nn + last.r_nn + q_between[0]
-        s_ne = m.r_ne + last.r_ne + q_between[1]
-        s_ee = m.r_ee + last.r_ee + q_between[2]
-        d = nu - last_nu
+def consistent(run: list[tuple[Measurement, float, float, tuple[float, float, float]]]) -> bool:
+    """Rejected measurements of successive epochs (each with its innovation north, east and the epoch's
+    step covariance) that agree: each innovation within the chi-square of the last one, given both noises
+    and the steps between."""
+    last, last_n, last_e, _ = run[-1]
+    q_nn = q_ne = q_ee = 0.0
+    for j in range(len(run) - 2, -1, -1):
+        m, nu_n, nu_e, _ = run[j]
+        a, b, c = run[j + 1][3]  # the steps from this epoch to the last one
+        q_nn, q_ne, q_ee = q_nn + a, q_ne + b, q_ee + c
+        s_nn = m.r_nn + last.r_nn + q_nn
+        s_ne = m.r_ne + last.r_ne + q_ne
+        s_ee = m.r_ee + last.r_ee + q_ee
+        dn, de = nu_n - last_n, nu_e - last_e
         det = s_nn * s_ee - s_ne * s_ne
-        if (
-            det <= 0
-            or (s_ee * d[0] ** 2 - 2 * s_ne * d[0] * d[1] + s_nn * d[1] ** 2) / det > _CONSISTENT_CHI2
-        ):
+        if det <= 0 or (s_ee * dn * dn - 2 * s_ne * dn * de + s_nn * de * de) / det > _CONSISTENT_CHI2:
             return False
     return True
