@@ -23,8 +23,8 @@ from runtime.core.timebase import truth_times_s
 from runtime.core.windows import DEFAULT_WINDOW
 from runtime.edge.codec import to_message
 from runtime.edge.inference import load_models
-from runtime.edge.navigation.distance import distance_motion
 from runtime.edge.navigation.displacement import vector_motion
+from runtime.edge.navigation.distance import distance_motion
 from runtime.edge.navigation.state import NavigationFilter
 from runtime.edge.runner import run_log_detailed, settings_for_log, summarize
 from runtime.edge.settings import DEFAULTS, NavigationSettings

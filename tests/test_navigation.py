@@ -2,7 +2,8 @@
 
 The truth flies a curve at 4 m/s; the "model" gives each epoch's true displacement turned by -40 deg and
 under-predicted by 0.8 (the per-flight gain the filter must learn: 40 deg, scale 1.25), plus noise of its
-stated variance; fixes come at 10 Hz. Each case drives the filter the way the navigator does (one motion per epoch, fixes as they arrive).
+stated variance; fixes come at 10 Hz. Each case drives the filter the way the navigator does (one motion
+per epoch, fixes as they arrive).
 """
 
 from __future__ import annotations
@@ -99,7 +100,7 @@ def sigmas_of(snap, t: float) -> float:
 
 def test_without_fixes_it_dead_reckons_from_the_origin_with_the_sensors_heading() -> None:
     flight = Flight(10)
-    nav, snaps = run(flight, fix_epochs=lambda k: False)
+    _, snaps = run(flight, fix_epochs=lambda k: False)
     want = sum(m.model_ne for m in flight.motions) * cmath.exp(1j * math.radians(10.0))
     assert complex(snaps[-1].north_m, snaps[-1].east_m) == pytest.approx(want)
     assert all(s.source == INITIALIZING and math.isnan(s.gnss_age_s) for s in snaps)
@@ -110,7 +111,7 @@ def test_without_fixes_it_dead_reckons_from_the_origin_with_the_sensors_heading(
 
 def test_fixes_are_followed_and_the_models_angle_and_scale_learned() -> None:
     flight = Flight(40)
-    nav, snaps = run(flight, fix_epochs=lambda k: k < 20)
+    _, snaps = run(flight, fix_epochs=lambda k: k < 20)
     s = snaps[19]
     assert s.source == GNSS and s.gnss_age_s == pytest.approx(0.0) and s.gnss_fused == 200
     assert all(error_m(snaps[k], k + 1.0) < 0.3 for k in range(2, 20))  # within the fixes' noise
@@ -145,7 +146,7 @@ def test_the_fixes_return_after_an_outage_without_a_jump_larger_than_the_covaria
     back (reset_counter bumped once) by a jump within 3 sigma of the covariance the epoch before, and every
     fix after it fused."""
     flight = Flight(40)
-    nav, snaps = run(flight, fix_epochs=lambda k: not 12 <= k < 28)
+    _, snaps = run(flight, fix_epochs=lambda k: not 12 <= k < 28)
     sources = [s.source for s in snaps]
     assert sources[11] == GNSS and sources[14:28] == [DEAD_RECKONING] * 14 and sources[28:] == [GNSS] * 12
     before, back = snaps[27], snaps[28]

@@ -220,8 +220,8 @@ def capture_log(
 def navigate(
     capture: Capture, gnss: GnssPlan | None = None, settings: TrackerSettings | None = None
 ) -> RunResult:
-    """The run of a captured log with the plan's fixes (default ``runtime.core.protocols.plan_for_log``) through a fresh
-    navigator (``settings``: default the capture's)."""
+    """The run of a captured log with the plan's fixes (default ``runtime.core.protocols.plan_for_log``)
+    through a fresh navigator (``settings``: default the capture's)."""
     assert capture.models is not None
     settings = settings or capture.settings
     plan = plan_for_log(capture.meta, gnss)
