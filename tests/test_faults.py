@@ -270,9 +270,10 @@ def test_bug8_a_bad_fix_is_not_a_fix(flight, models, clean, payload: bytes, reas
 
 
 def test_bug8_a_fix_that_arrives_2_s_late_is_placed_at_its_own_time(flight, models, clean) -> None:
-    """Every fix reaches the runtime 2 s late (a slow GNSS link): each carries its
-    time on the sensor clock, so it lands where it belongs (before: 2 s late, without a word), and the
-    alignment waits for them: the epochs meanwhile say "aligning", then the positions are the clean run's."""
+    """Every fix reaches the runtime 2 s late (a slow GNSS link): each carries its time on the sensor clock, so
+    it lands where it belongs (before the filter: 2 s late, without a word), moved to the epoch it is fused
+    at by the model's displacement since its time: after the first two epochs every epoch fuses fixes 2 s
+    old ("gnss"), none is stale or rejected, and the track stays within its covariance of the clean run's."""
     late: list[tuple[float, bytes]] = []
 
     def delay(t: str, t_s: float, payload: bytes) -> list[tuple[str, bytes]] | None:
@@ -285,11 +286,13 @@ def test_bug8_a_fix_that_arrives_2_s_late_is_placed_at_its_own_time(flight, mode
 
     r = run(flight, models, delay)
     assert r.counters.truth_samples + len(late) == clean.counters.truth_samples  # the last 2 s never came
-    assert all("aligning" in e.status for e in r.estimates[:7])
-    for x, y in zip(r.estimates[7:], clean.estimates[7:], strict=True):
-        assert (x.north_m, x.east_m, x.down_m, x.status) == pytest.approx(
-            (y.north_m, y.east_m, y.down_m, y.status)
-        )
+    assert [e.source for e in r.estimates[:2]] == ["initializing"] * 2
+    assert {e.source for e in r.estimates[2:]} == {"gnss"} and {e.source for e in clean.estimates} == {"gnss"}
+    assert r.estimates[-1].gnss_age_s == pytest.approx(2.0, abs=0.1) and clean.estimates[-1].gnss_age_s < 0.1
+    assert r.counters.gnss_stale == r.counters.gnss_rejected == 0 and r.estimates[-1].reset_counter == 1
+    for x, y in zip(r.estimates[6:], clean.estimates[6:], strict=True):
+        off = math.hypot(x.north_m - y.north_m, x.east_m - y.east_m)
+        assert off < 2.0 * math.hypot(x.position_sigma_m[0], x.position_sigma_m[1])  # measured <= 1.1
 
 
 def test_bug11_a_misaligned_imu_is_left_out_flagged(flight, models, clean) -> None:
