@@ -405,3 +405,11 @@ def test_bench_quick_writes_every_figure(tmp_path: Path) -> None:
     assert finite_positive(report["int8_accuracy"]["vertical/path_09"]["float32"]["height_rmse_m"])
     assert set(report["targets"]) >= {"realtime_p50_ms", "cpu_pct_per_drone", "fleet_drones"}
     assert "fleet: max" in result.stdout and "p99 ms" in result.stdout
+    nav = report["navigation"]  # the filter's per-epoch cost, offline, per GNSS plan
+    assert len(nav["plans"]) == 3 and report["targets"]["navigation_filter_us"]["measured"] is not None
+    for row in nav["plans"].values():
+        assert row["epochs"] >= 30 and 0 < row["filter_us_per_epoch"] < row["navigator_us_per_epoch"]
+    assert (
+        nav["plans"]["10 Hz fixes throughout"]["fixes"] > 300
+        and "navigation filter per epoch" in result.stdout
+    )

@@ -8,9 +8,12 @@ the fold's own models directory as ``trainer export`` does, and runs every held-
 runtime's offline runner on both paths (``trainer.displacement_report``). So the figures are the runtime's,
 on the same flights and folds for both paths.
 
-Each finished fold is kept in ``runs/crossval/displacement-*.json`` and skipped when the command runs again.
-The section goes into ``reports/crossval.md`` (between its markers; the scalar tables are kept) and the
-figures into ``reports/crossval_displacement.json``.
+Each fold's models are kept (``runs/crossval/displacement/fold-*/models``): a fold whose models are there is
+not trained again, only evaluated (the runtime may have changed since), so the tables can be made again
+without retraining. Each held-out flight also runs the GNSS protocols A-D through the runtime
+(``trainer.protocols``). The section goes into ``reports/crossval.md`` (between its markers; the scalar
+tables are kept), the protocol tables into ``reports/protocols.md``, and the figures into
+``reports/crossval_displacement.json``.
 """
 
 from __future__ import annotations
@@ -121,15 +124,21 @@ def evaluate_fold(
 ) -> dict[str, Any]:
     """Every held-out flight of a fold through the runtime with the fold's models: both paths, and the GNSS
     protocols (``trainer.protocols``)."""
-    from trainer.displacement_report import both_paths, flight_row
+    from runtime.edge.runner import capture_log
+    from runtime.flightlog import read_flight
+    from trainer.displacement_report import PATHS, both_paths, flight_row
+    from trainer.protocols import flight_figures, without_series
 
     t0 = time.perf_counter()
     flights = []
     for folder, held_out in held.items():
         for p in held_out:
             path = flight_file(args.flights, folder, p)
-            row = flight_row(both_paths(path, models_dir))
-            row["imus"] = _imus(path)
+            log = read_flight(path)
+            captures = {m: capture_log(path, models_dir, "rda", model=m) for m in PATHS}
+            row = flight_row(both_paths(path, models_dir, captures))
+            row["imus"] = len(log.imus)
+            row["protocols"] = {m: without_series(flight_figures(c, log)) for m, c in captures.items()}
             flights.append(row)
     return {
         "held_out": held,
@@ -137,12 +146,6 @@ def evaluate_fold(
         "flights": flights,
         "seconds": {"train": train_s, "evaluate": round(time.perf_counter() - t0, 1)},
     }
-
-
-def _imus(path: Path) -> int:
-    from runtime.flightlog import read_flight
-
-    return len(read_flight(path).imus)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -168,13 +171,16 @@ def run(args: argparse.Namespace) -> int:
     cache: dict = {}
     results = []
     for i, held in enumerate(folds):
+        # A fold whose models are kept is evaluated again (the runtime may have changed), not retrained.
         key = fold_tag(held)
-        if key not in done:
-            print(f"crossval {DISPLACEMENT}: fold {i + 1}/{len(folds)} holds out {held}", file=sys.stderr)
-            done[key] = run_fold(held, paths, args, cache)
-            done_path.parent.mkdir(parents=True, exist_ok=True)
-            done_path.write_text(json.dumps(done, indent=1))
-        results.append(done[key])
+        print(f"crossval {DISPLACEMENT}: fold {i + 1}/{len(folds)} holds out {held}", file=sys.stderr)
+        fold = run_fold(held, paths, args, cache)
+        if fold["seconds"]["train"] is None and key in done:
+            fold["seconds"]["train"] = done[key]["seconds"].get("train")
+        done[key] = fold
+        done_path.parent.mkdir(parents=True, exist_ok=True)
+        done_path.write_text(json.dumps(done, indent=1))
+        results.append(fold)
     if not results:
         raise QuadnetError("nothing to cross-validate")
     result: dict[str, Any] = {
@@ -194,7 +200,10 @@ def run(args: argparse.Namespace) -> int:
     (reports / JSON_NAME).write_text(json.dumps(result, indent=1))
     md = reports / "crossval.md"
     splice(md, lines)
-    print(f"wrote {md} and {reports / JSON_NAME} ({time.perf_counter() - t0:.0f} s)")
+    from trainer.protocols import write_crossval_protocols
+
+    protocols = write_crossval_protocols(reports, result)
+    print(f"wrote {md}, {protocols} and {reports / JSON_NAME} ({time.perf_counter() - t0:.0f} s)")
     return 0
 
 

@@ -57,14 +57,19 @@ TRIED = (
 )
 
 
-def run_flight(log_path: Path, models_dir: Path, model: str) -> dict[str, Any]:
+def run_flight(log_path: Path, models_dir: Path, model: str, capture: Any = None) -> dict[str, Any]:
     """One flight through the runtime's offline runner on one path: its summary and per-epoch series
-    (each position at its epoch's end; truth on the IMU clock)."""
+    (each position at its epoch's end; truth on the IMU clock). ``capture``: the flight already through the
+    runner's tracker and models (``runtime.edge.runner.capture_log``: the same estimates, run once for this
+    and the GNSS protocols)."""
     from runtime.core.timebase import truth_times_s
-    from runtime.edge.runner import run_log_detailed, settings_for_log, summarize
+    from runtime.edge.runner import navigate, run_log_detailed, settings_for_log, summarize
     from runtime.flightlog import read_flight
 
-    result = run_log_detailed(log_path, models_dir, "rda", model=model)
+    if capture is not None:
+        result = navigate(capture)
+    else:
+        result = run_log_detailed(log_path, models_dir, "rda", model=model)
     s = summarize(log_path, result)
     valid = [e for e in result.estimates if e.valid]
     log = read_flight(log_path)
@@ -86,8 +91,9 @@ def run_flight(log_path: Path, models_dir: Path, model: str) -> dict[str, Any]:
     }
 
 
-def both_paths(log_path: Path, models_dir: Path) -> dict[str, dict[str, Any]]:
-    return {model: run_flight(log_path, models_dir, model) for model in PATHS}
+def both_paths(log_path: Path, models_dir: Path, captures: dict | None = None) -> dict[str, dict[str, Any]]:
+    captures = captures or {}
+    return {model: run_flight(log_path, models_dir, model, captures.get(model)) for model in PATHS}
 
 
 def flight_row(runs: dict[str, dict[str, Any]]) -> dict[str, Any]:

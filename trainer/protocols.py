@@ -226,6 +226,8 @@ def flight_figures(capture, log, settings=None) -> dict[str, Any]:
             "rejected": s.fixes_rejected,
             "within_dr": s.dead_reckoning_within_1sigma,
             "within_all": s.position_within_1sigma,
+            "epochs": len(ep.end_s),
+            "dr_epochs": int(np.sum(ep.source == "dead_reckoning")),
         }
         o = _outage(s, ended_by_fix=name == "C")
         if o is not None:
@@ -286,3 +288,349 @@ def run_flight_protocols(log_path: Path, models_dir: Path, model: str | None = N
 
 def without_series(row: dict) -> dict:
     return {k: v for k, v in row.items() if not k.startswith("_")}
+
+
+# ------------------------------------------------------------------------------------------------ reports
+
+PROTOCOLS_MD = "protocols.md"
+CROSSVAL_BEGIN, CROSSVAL_END = "<!-- protocols crossval: begin -->", "<!-- protocols crossval: end -->"
+TEST_BEGIN, TEST_END = "<!-- protocols test flights: begin -->", "<!-- protocols test flights: end -->"
+HEADER = """# Navigating with GNSS while it lasts: protocols A-D
+
+The runtime's navigation filter (`runtime/edge/navigation/`, README "How it navigates") on every held-out
+flight of the cross-validation and on the paper's two test flights, through the runtime's offline path
+(`trainer.protocols`): A GNSS for the first 5 s then none, B the first half then none, C lost from 25% to
+75% of the flight and back for the last quarter, D as B with one fix in ten replaced by a 30 m jump.
+Baselines from the same per-epoch model outputs: "today's rule", the runtime before the filter (a 5 s
+complex least-squares alignment, its angle whole and half its scale, the up-rate offset on vertical
+flights, the position reset to the truth at its end) on the 5 s before the outage (for A: the first 5 s,
+today's runtime exactly), and "last fix held still". The filter's noise values and gates were chosen on the
+cross-validation's held-out flights other than the test flights (H4, V9): those report, never select.
+"""
+
+
+def _vals(rows: list[dict], protocol: str, key: str, absolute: bool = False) -> np.ndarray:
+    v = np.array([r[protocol].get(key, np.nan) for r in rows], float)
+    v = v[np.isfinite(v)]
+    return np.abs(v) if absolute else v
+
+
+def _mm(v: np.ndarray, digits: int = 1) -> str:
+    """median (worst)"""
+    return "–" if not v.size else f"{np.median(v):.{digits}f} ({np.max(v):.{digits}f})"
+
+
+def _within(rows: list[dict], protocol: str, key: str = "within_dr") -> list[float]:
+    """The share within 1 sigma per axis, pooled over the flights' (dead-reckoned) epochs."""
+    count = "dr_epochs" if key == "within_dr" else "epochs"
+    got = [(r[protocol][key], r[protocol][count]) for r in rows if r[protocol].get(key) is not None]
+    if not got:
+        return [float("nan")] * 3
+    w = np.array([n for _, n in got], float)
+    return [float(v) for v in np.sum(w[:, None] * np.array([x for x, _ in got], float), 0) / w.sum()]
+
+
+def group(rows: list[dict]) -> dict[str, Any]:
+    """The protocol figures over a set of flights (one path)."""
+    b = [r for r in rows if "outage_pct" in r["B"]]
+    c = [r for r in rows if "jump_sigmas" in r["C"]]
+    jumps = sum(r["D"].get("jumps", 0) for r in rows)
+    return {
+        "flights": len(rows),
+        "A_pct": _vals(rows, "A", "final_pct"),
+        "A_today_pct": _vals(rows, "A", "today_final_pct"),
+        "A_down": _vals(rows, "A", "down_m", True),
+        "A_today_down": _vals(rows, "A", "today_down_m", True),
+        "B_flights": len(b),
+        "B_pct": _vals(b, "B", "outage_pct"),
+        "B_m": _vals(b, "B", "outage_m"),
+        "B_today_pct": _vals(b, "B", "today_pct"),
+        "B_held_pct": _vals(b, "B", "held_pct"),
+        "C_flights": len(c),
+        "C_pct": _vals(c, "C", "outage_pct"),
+        "C_today_pct": _vals(c, "C", "today_pct"),
+        "C_held_pct": _vals(c, "C", "held_pct"),
+        "C_jump_sigmas": _vals(c, "C", "jump_sigmas"),
+        "C_jump_m": _vals(c, "C", "jump_m"),
+        "C_rejected_after": int(sum(r["C"].get("rejected_after_return", 0) for r in c)),
+        "D_jumps": jumps,
+        "D_rejected": sum(r["D"].get("jumps_rejected", 0) for r in rows) / jumps if jumps else float("nan"),
+        "D_pct": _vals(b, "D", "outage_pct"),
+        "D_vs_B": _vals(b, "D", "vs_B", True),
+        "within_A": _within(rows, "A"),
+        "within_B": _within(rows, "B"),
+        "within_A_all": _within(rows, "A", "within_all"),
+        "within_B_all": _within(rows, "B", "within_all"),
+    }
+
+
+def _pct3(v: list[float]) -> str:
+    return " / ".join("–" if not np.isfinite(x) else f"{100 * x:.0f}%" for x in v)
+
+
+def _cal_verdict(v: list[float]) -> str:
+    lo, hi = TARGETS["within"]
+    off = [
+        f"{n} {100 * x:.0f}%" for n, x in zip("NED", v, strict=True) if np.isfinite(x) and not lo <= x <= hi
+    ]
+    return "met" if not off else "missed (" + ", ".join(off) + ")"
+
+
+def summary_table(g: dict[str, Any]) -> list[str]:
+    """One set of flights: every protocol's figures beside the baselines."""
+    return [
+        "| protocol | figure | filter | today's rule | last fix held |",
+        "|---|---|---:|---:|---:|",
+        f"| A | final planar error, % of the path | {_mm(g['A_pct'])} | {_mm(g['A_today_pct'])} | - |",
+        f"| A | final down error, m | {_mm(g['A_down'], 2)} | {_mm(g['A_today_down'], 2)} | - |",
+        f"| B ({g['B_flights']} flights) | error at the outage's end, % of its path | {_mm(g['B_pct'])} "
+        f"| {_mm(g['B_today_pct'])} | {_mm(g['B_held_pct'])} |",
+        f"| B | the same, m | {_mm(g['B_m'], 2)} | - | - |",
+        f"| C ({g['C_flights']} flights) | error at the outage's end, % of its path | {_mm(g['C_pct'])} "
+        f"| {_mm(g['C_today_pct'])} | {_mm(g['C_held_pct'])} |",
+        f"| C | jump when the fixes return, sigmas (m) | {_mm(g['C_jump_sigmas'], 2)} "
+        f"({np.median(g['C_jump_m']) if g['C_jump_m'].size else float('nan'):.2f} m median) | - | - |",
+        f"| C | fixes rejected after the return | {g['C_rejected_after']} | - | - |",
+        f"| D | jumps rejected | {100 * g['D_rejected']:.1f}% of {g['D_jumps']} | - | - |",
+        f"| D | error at the outage's end, % of its path; abs(D / B - 1) | {_mm(g['D_pct'])}; "
+        f"{_mm(g['D_vs_B'], 3)} | - | - |",
+        f"| A | within 1 sigma N / E / D, dead-reckoned epochs (every epoch) | {_pct3(g['within_A'])} "
+        f"({_pct3(g['within_A_all'])}) | - | - |",
+        f"| B | within 1 sigma N / E / D, dead-reckoned epochs (every epoch) | {_pct3(g['within_B'])} "
+        f"({_pct3(g['within_B_all'])}) | - | - |",
+    ]
+
+
+def targets(g: dict[str, Any], tests: dict[str, dict] | None = None) -> list[str]:
+    """Issue 18's targets against one set of figures (and each test flight's B where given)."""
+    med = lambda v: float(np.median(v)) if v.size else float("nan")  # noqa: E731
+    b, bt, bh = med(g["B_pct"]), med(g["B_today_pct"]), med(g["B_held_pct"])
+    c, ct, ch = med(g["C_pct"]), med(g["C_today_pct"]), med(g["C_held_pct"])
+    a, at = med(g["A_pct"]), med(g["A_today_pct"])
+    over = int(np.sum(g["C_jump_sigmas"] > TARGETS["C_jump_sigmas"]))
+    dvb = med(g["D_vs_B"])
+    lines = [
+        f"- B: median {b:.1f}% <= {TARGETS['B_crossval_pct']:.0f}%: "
+        + (
+            "met"
+            if b <= TARGETS["B_crossval_pct"]
+            else f"missed by {b - TARGETS['B_crossval_pct']:.1f} points"
+        )
+        + f"; beats today's rule ({bt:.1f}%) and the last fix held ({bh:.1f}%): "
+        + ("yes" if b < bt and b < bh else "no"),
+        f"- A: median {a:.1f}% against today's {at:.1f}%: "
+        + ("no worse" if a <= at else f"worse by {a - at:.1f}"),
+        f"- C: jump within 3 sigma on {g['C_flights'] - over} of {g['C_flights']} flights"
+        f" (worst {np.max(g['C_jump_sigmas']) if g['C_jump_sigmas'].size else float('nan'):.2f} sigma); "
+        f"fixes rejected after the return: {g['C_rejected_after']}; error at the outage's end {c:.1f}% "
+        f"against today's rule {ct:.1f}% and the last fix held {ch:.1f}%: "
+        + ("beats both" if c < ct and c < ch else "does not beat both"),
+        f"- D: {100 * g['D_rejected']:.1f}% of the jumps rejected (>= {100 * TARGETS['D_rejected']:.0f}%: "
+        + ("met" if g["D_rejected"] >= TARGETS["D_rejected"] else "missed")
+        + f"); error against B's: median abs(D / B - 1) {dvb:.3f} (<= {TARGETS['D_vs_B']:.2f}: "
+        + ("met" if dvb <= TARGETS["D_vs_B"] else "missed")
+        + ")",
+        f"- calibration (dead-reckoned epochs, 68% +- 10 points per axis): A {_cal_verdict(g['within_A'])}, "
+        f"B {_cal_verdict(g['within_B'])}",
+    ]
+    for key, row in (tests or {}).items():
+        v = row["B"].get("outage_pct", float("nan"))
+        lines.append(
+            f"- B on test flight {key}: {v:.1f}% <= {TARGETS['B_test_pct']:.0f}%: "
+            + ("met" if v <= TARGETS["B_test_pct"] else f"missed by {v - TARGETS['B_test_pct']:.1f} points")
+        )
+    return lines
+
+
+def per_flight_table(rows: list[dict]) -> list[str]:
+    lines = [
+        "| flight | IMUs | s | A % (today) | B % (today, held) | C % (today, held) | C jump sigmas | D jumps "
+        "rejected | D % |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    f = lambda d, k, n=1: "–" if d.get(k) is None or not np.isfinite(d.get(k)) else f"{d[k]:.{n}f}"  # noqa: E731
+    for r in sorted(rows, key=lambda r: r["flight"]):
+        a, b, c, d = r["A"], r["B"], r["C"], r["D"]
+        lines.append(
+            f"| {r['flight']} | {r.get('imus', '')} | {r['duration_s']:.0f} | {f(a, 'final_pct')} "
+            f"({f(a, 'today_final_pct')}) | {f(b, 'outage_pct')} ({f(b, 'today_pct')}, {f(b, 'held_pct')}) "
+            f"| {f(c, 'outage_pct')} ({f(c, 'today_pct')}, {f(c, 'held_pct')}) | {f(c, 'jump_sigmas', 2)} "
+            f"| {d.get('jumps_rejected', 0)}/{d.get('jumps', 0)} | {f(d, 'outage_pct')} |"
+        )
+    return lines
+
+
+def _splice(path: Path, begin: str, end: str, lines: list[str]) -> None:
+    text = path.read_text() if path.is_file() else HEADER
+    block = "\n".join([begin, *lines, end])
+    if begin in text and end in text:
+        head, rest = text.split(begin, 1)
+        text = head + block + rest.split(end, 1)[1]
+    else:
+        text = text.rstrip("\n") + "\n\n" + block + "\n"
+    path.write_text(text)
+
+
+def _json_figures(g: dict[str, Any]) -> dict[str, Any]:
+    out = {}
+    for k, v in g.items():
+        if isinstance(v, np.ndarray):
+            out[k] = {
+                "median": float(np.median(v)) if v.size else None,
+                "max": float(np.max(v)) if v.size else None,
+            }
+        else:
+            out[k] = v
+    return out
+
+
+def write_crossval_protocols(reports_dir: Path, result: dict[str, Any]) -> Path:
+    """reports/protocols.md, its cross-validation section: every held-out flight (the figures also into
+    ``result["protocols"]``)."""
+    from trainer.displacement_run import TEST
+
+    rows = [r for fold in result["folds"] for r in fold["flights"] if "protocols" in r]
+    tests = {f"{folder}/path_{p:02d}" for folder, p in TEST.items()}
+    lines = [
+        f"## Cross-validation: {len(rows)} held-out flights ({result['folds_k']} folds), through the runtime",
+        "",
+        "Each fold's models (the cross-validation's recipe) on its held-out flights; medians (worst) over "
+        "the flights. The settings were chosen on these flights less the test flights "
+        f"({', '.join(sorted(tests))}), which are in the tables below as every fold's flights are.",
+        "",
+    ]
+    figures: dict[str, Any] = {}
+    for path, title in (
+        ("displacement", "Displacement path (the runtime's default)"),
+        ("distance", "Scalar path (`--model distance`)"),
+    ):
+        prow = [
+            {"flight": r["flight"], "imus": r["imus"], **r["protocols"][path]}
+            for r in rows
+            if path in r["protocols"]
+        ]
+        if not prow:
+            continue
+        g = group(prow)
+        figures[path] = _json_figures(g)
+        lines += [f"### {title}", "", *summary_table(g), ""]
+        if path == "displacement":
+            lines += ["Targets (issue 18, all held-out flights):", "", *targets(g), ""]
+            groups = {
+                "horizontal": [r for r in prow if r["flight"].startswith("horizontal")],
+                "vertical, 4 IMUs": [r for r in prow if r["flight"].startswith("vertical") and r["imus"] > 1],
+                "vertical, IMU 1 only": [
+                    r for r in prow if r["flight"].startswith("vertical") and r["imus"] == 1
+                ],
+                "validation (all but the test flights)": [r for r in prow if r["flight"] not in tests],
+            }
+            lines += [
+                "| flights | n | A % | B % (today, held) | C % | C jump sigmas "
+                "| within 1 sigma B N / E / D |",
+                "|---|---:|---:|---:|---:|---:|---|",
+            ]
+            for name, sub_rows in groups.items():
+                if not sub_rows:
+                    continue
+                s = group(sub_rows)
+                figures[f"{path}: {name}"] = _json_figures(s)
+                lines.append(
+                    f"| {name} | {len(sub_rows)} | {_mm(s['A_pct'])} | {_mm(s['B_pct'])} "
+                    f"({_mm(s['B_today_pct'])}, {_mm(s['B_held_pct'])}) | {_mm(s['C_pct'])} "
+                    f"| {_mm(s['C_jump_sigmas'], 2)} | {_pct3(s['within_B'])} |"
+                )
+            lines += ["", "#### Per flight (displacement path)", "", *per_flight_table(prow), ""]
+    result["protocols"] = figures
+    path = Path(reports_dir) / PROTOCOLS_MD
+    _splice(path, CROSSVAL_BEGIN, CROSSVAL_END, lines)
+    (Path(reports_dir) / "protocols_crossval.json").write_text(
+        __import__("json").dumps(
+            {
+                "figures": figures,
+                "flights": [{"flight": r["flight"], "imus": r["imus"], **r["protocols"]} for r in rows],
+            },
+            indent=1,
+            default=float,
+        )
+    )
+    return path
+
+
+def plot_test_flight(reports_dir: Path, key: str, row: dict[str, Any]) -> Path:
+    """Protocols B and C on one flight: north, east and height against time, truth, the filter's track and
+    its 1-sigma band, the outage shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    truth = row["_truth"]
+    fig, axes = plt.subplots(3, 2, figsize=(13, 9), sharex=True)
+    for col, name in enumerate(("B", "C")):
+        s, f = row["_series"][name], row[name]
+        t = np.array(s["t_s"])
+        sigma = np.array(s["sigma_ned_m"], float).reshape(-1, 3)
+        for i, (k, label, sign) in enumerate(
+            (("north_m", "north (m)", 1), ("east_m", "east (m)", 1), ("down_m", "height (m)", -1))
+        ):
+            ax = axes[i, col]
+            ax.plot(truth["t_s"], sign * np.array(truth[k]), "k-", lw=2.2, label="truth")
+            v = sign * np.array(s[k])
+            ax.plot(t, v, "C0-", marker="o", ms=3, lw=1.4, label="filter (displacement path)")
+            ax.fill_between(
+                t, v - sigma[:, i], v + sigma[:, i], color="C0", alpha=0.2, label="filter 1-sigma"
+            )
+            if "outage_from_s" in f:
+                ax.axvspan(f["outage_from_s"], f["outage_to_s"], color="0.85", zorder=0, label="no GNSS")
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+        title = (
+            f"protocol {name}: error at the outage's end {f.get('outage_pct', float('nan')):.1f}% of its path"
+        )
+        if name == "C" and "jump_sigmas" in f:
+            title += f", jump at the return {f['jump_sigmas']:.2f} sigma"
+        axes[0, col].set_title(title, fontsize=10)
+        axes[-1, col].set_xlabel("time (s, IMU clock)")
+    axes[0, 0].legend(fontsize=8, loc="best")
+    today = [row[p].get("today_pct", float("nan")) for p in ("B", "C")]
+    fig.suptitle(f"{row['flight']}: GNSS protocols B and C (today's rule {today[0]:.1f}% / {today[1]:.1f}%)")
+    fig.tight_layout()
+    path = Path(reports_dir) / f"protocols_{key}.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def write_test_protocols(reports_dir: Path, tests: dict[str, dict[str, Any]], models: str) -> Path:
+    """reports/protocols.md, its test-flight section (the shipped models), with a plot per flight."""
+    reports_dir = Path(reports_dir)
+    figures = [plot_test_flight(reports_dir, key, row) for key, row in tests.items()]
+    rows = list(tests.values())
+    g = group(rows)
+    lines = [
+        f"## The paper's test flights, shipped models ({models}), through the runtime",
+        "",
+        *summary_table(g),
+        "",
+        *per_flight_table(rows),
+        "",
+        "Targets (issue 18) on these flights:",
+        "",
+        *targets(g, tests),
+        "",
+        *[f"![{f.stem}]({f.name})" for f in figures],
+    ]
+    path = reports_dir / PROTOCOLS_MD
+    _splice(path, TEST_BEGIN, TEST_END, lines)
+    return path
+
+
+def test_flight_protocols(models_dir: Path, flights_dir: Path) -> dict[str, dict[str, Any]]:
+    """The paper's two test flights (H4, V9) through every protocol on the default path."""
+    from trainer.displacement_run import TEST
+    from trainer.splits import flight_file
+
+    return {
+        f"{folder}_{p:02d}": run_flight_protocols(flight_file(flights_dir, folder, p), Path(models_dir))
+        for folder, p in TEST.items()
+    }

@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from runtime.core.errors import QuadnetError
+from runtime.core.protocols import DATASET_GNSS_WINDOW_S
 from trainer.recipe import recipe
 from trainer.runs import RUNS_DIR, SUMMARY, read_summary, run_name
 from trainer.splits import EXPERIMENTS, FLIGHTS_DIR, Split, flight_file, get_experiment, split_flights
@@ -202,7 +203,7 @@ def trajectories(settings: ReproduceSettings) -> dict:
                     "truth_east_m": [float(v) for v in truth.east_m],
                     "truth_up_m": [-float(v) for v in truth.down_m],
                     "truth_t_s": [float(v) for v in truth_t_s],
-                    "alignment_s": tracker.truth_alignment_s,
+                    "alignment_s": DATASET_GNSS_WINDOW_S,
                 }
     return out
 
@@ -225,6 +226,7 @@ def reproduce(settings: ReproduceSettings, command: str = "trainer reproduce") -
     t3 = time.perf_counter()
     traj = trajectories(settings)
     displacement = test_flights(settings.models_dir, settings.flights_dir)
+    write_protocols(settings)
     timings["trajectories_s"] = time.perf_counter() - t3
     summaries = {name: read_summary(path).to_json() for name, path in runs.items()}
     disp_summary = _displacement_summary(disp_run)
@@ -268,17 +270,31 @@ def reproduce_displacement(settings: ReproduceSettings, command: str) -> Path:
     lines = write_test_section(settings.reports_dir, tests)
     md = Path(settings.reports_dir) / "paper_tables.md"
     splice(md, lines, before="## Figures")
+    protocols = write_protocols(settings)
     path = Path(settings.reports_dir) / "paper_tables.json"
     blob = json.loads(path.read_text()) if path.is_file() else {}
     blob["displacement"] = {
         "test_flights": test_blob(tests),
         "run": _displacement_summary(run_dir),
         "shipped": shipped,
+        "protocols": protocols,
         "seconds": round(time.perf_counter() - t0, 1),
         "tiny": settings.tiny,
     }
     path.write_text(json.dumps(blob, indent=1, default=str))
     return md
+
+
+def write_protocols(settings: ReproduceSettings) -> dict:
+    """The GNSS protocols A-D on the test flights with the shipped models (reports/protocols.md, plots);
+    returns their figures."""
+    from runtime.edge.inference import load_models
+    from trainer.protocols import test_flight_protocols, without_series, write_test_protocols
+
+    tests = test_flight_protocols(settings.models_dir, settings.flights_dir)
+    label = load_models(settings.models_dir, None).label
+    write_test_protocols(settings.reports_dir, tests, label)
+    return {key: without_series(row) for key, row in tests.items()}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

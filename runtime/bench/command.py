@@ -110,7 +110,7 @@ def _cpus(text: str) -> tuple[int, ...]:
 def run(args: argparse.Namespace) -> int:
     # Here, not at the top: runtime.cli imports this module in every runtime process to register the
     # subcommand, and the bench's parts load only when the bench runs.
-    from runtime.bench import accuracy, inference_timing, report
+    from runtime.bench import accuracy, inference_timing, navigation_timing, report
     from runtime.bench.bridge import bridge_figures
     from runtime.bench.fleet_search import fleet_search
     from runtime.bench.plan import QUICK, REALTIME_FLIGHT, TEST_FLIGHTS, Plan
@@ -166,6 +166,7 @@ def run(args: argparse.Namespace) -> int:
     )
     out["inference"] = inference_timing.inference(args.models, plan, work, say)
     out["int8_accuracy"] = accuracy.int8_accuracy(args.models, say)
+    out["navigation"] = navigation_timing.navigation(args.models, say)
 
     def one_drone(name: str, speed: float, flight_s: float, streaming: bool = True) -> Scenario:
         return scenario(name, 1, (REALTIME_FLIGHT,), speed, flight_s, 0.0, args.models, plan, streaming)

@@ -22,6 +22,8 @@ TARGETS = {
     "torch_over_onnxruntime": 3.0,
     "fleet_drones": 100,
     "fleet_p99_ms": 50.0,
+    # The navigation filter's per-epoch cost with its fixes (issue 18), offline, us.
+    "navigation_filter_us": 100.0,
 }
 
 

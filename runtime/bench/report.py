@@ -64,6 +64,7 @@ def targets(report: dict) -> dict:
         "peak_rss_mb": (rt["peak_rss_mb"], "<="),
         "torch_over_onnxruntime": (min(ratios) if ratios else None, ">="),
         "fleet_drones": (fleet["max_drones"], ">="),
+        "navigation_filter_us": (report.get("navigation", {}).get("filter_us_per_epoch_max"), "<="),
     }
     out = {}
     for name, (value, op) in rows.items():
@@ -161,6 +162,20 @@ def _inference_table(report: dict) -> list[str]:
     return lines
 
 
+def _navigation_lines(report: dict) -> list[str]:
+    nav = report.get("navigation")
+    if not nav:
+        return []
+    return [
+        f"navigation filter per epoch on {nav['flight']}: "
+        + "; ".join(
+            f"{name} {r['filter_us_per_epoch']:.1f} us (navigator {r['navigator_us_per_epoch']:.1f} us)"
+            for name, r in nav["plans"].items()
+        ),
+        "",
+    ]
+
+
 def format_table(report: dict) -> str:
     """The figures as the README quotes them."""
     m, v, f = report["machine"], report["versions"], report["fleet"]
@@ -185,6 +200,7 @@ def format_table(report: dict) -> str:
             "",
             *_inference_table(report),
             "",
+            *_navigation_lines(report),
             f"fleet: max {f['max_drones']} drones held at real time for {f['duration_s_per_step']:.0f} s "
             f"({steps})",
             *([format_line(report["bridge"])] if "bridge" in report else []),
