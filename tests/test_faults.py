@@ -270,10 +270,11 @@ def test_bug8_a_bad_fix_is_not_a_fix(flight, models, clean, payload: bytes, reas
 
 
 def test_bug8_a_fix_that_arrives_2_s_late_is_placed_at_its_own_time(flight, models, clean) -> None:
-    """Every fix reaches the runtime 2 s late (a slow GNSS link): each carries its time on the sensor clock, so
-    it lands where it belongs (before the filter: 2 s late, without a word), moved to the epoch it is fused
-    at by the model's displacement since its time: after the first two epochs every epoch fuses fixes 2 s
-    old ("gnss"), none is stale or rejected, and the track stays within its covariance of the clean run's."""
+    """Every fix reaches the runtime 2 s late (a slow GNSS link): each carries its time on the sensor clock,
+    so it lands where it belongs (before the filter: 2 s late, without a word), moved to the epoch it is
+    fused at by the model's displacement since its time: after the first two epochs every epoch fuses fixes
+    2 s old ("gnss"), none is stale or rejected, and the track stays within its covariance of the clean
+    run's."""
     late: list[tuple[float, bytes]] = []
 
     def delay(t: str, t_s: float, payload: bytes) -> list[tuple[str, bytes]] | None:
