@@ -8,6 +8,9 @@ LOG ?= data/flights/horizontal/path_04.mcap
 MODE ?= rda
 # empty: the runtime's default (the displacement model); MODEL=distance: the paper's scalar path
 MODEL ?=
+# GNSS (the log's truth) for the first this many seconds, then dead reckoning: the epoch lines' source
+# switches from gnss to dead_reckoning, and the summary says how the outage ended
+GNSS_WINDOW ?= 20
 
 .PHONY: demo test lint bench reproduce clean
 
@@ -24,7 +27,7 @@ $(DEV)/.installed: pyproject.toml
 	touch $@
 
 demo: $(EDGE)/.installed
-	$(EDGE)/bin/runtime --models models/ --mode $(MODE) --replay $(LOG) $(if $(MODEL),--model $(MODEL))
+	$(EDGE)/bin/runtime --models models/ --mode $(MODE) --replay $(LOG) --gnss-window $(GNSS_WINDOW) $(if $(MODEL),--model $(MODEL))
 
 test: $(DEV)/.installed
 	$(DEV)/bin/ruff check .
