@@ -243,7 +243,10 @@ def flight_figures(capture, log, settings=None) -> dict[str, Any]:
             if name == "C" and o.last_epoch + 1 < len(ep.end_s):
                 r = o.last_epoch + 1
                 f["jump_m"], f["jump_sigmas"] = _jump(ep, r)
-                f["rejected_after_return"] = int(ep.rejected[-1] - ep.rejected[r - 1])
+                # Every fix offered after the outage (on the IMU clock: its end plus the offset) fused?
+                back_s = 0.75 * duration_s + log.imu_to_truth_offset_s
+                before = max(int(np.searchsorted(ep.end_s, back_s, side="right")) - 1, 0)
+                f["rejected_after_return"] = int(ep.rejected[-1] - ep.rejected[before])
         if name == "A":
             # As the runtime had it: the first 5 s of the IMU clock, the truth reset at their end.
             anchor = _anchor_before(ep, TODAY_WINDOW_S)

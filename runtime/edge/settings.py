@@ -91,26 +91,29 @@ class NavigationSettings:
     # The model's calibration: angle (from the model's frame to the true course) and log speed scale, with
     # a random walk each (per square root of a second), the scale's prior (log, 1-sigma) and limits; before
     # any fix the angle is the sensors' own heading at start, this uncertain.
-    angle_walk_deg: float = 0.5
-    scale_walk: float = 0.005
+    angle_walk_deg: float = 2.0
+    scale_walk: float = 0.04
     scale_prior_sigma: float = 0.15
     scale_min: float = 0.5
     scale_max: float = 2.0
     no_fix_angle_sigma_deg: float = 45.0
     # The up-rate bias (m/s, added to the model's up): prior 1-sigma on vertical flights (a steady climb is
     # hardly visible in 1 s of IMU data) and on the others, and its random walk.
-    up_rate_prior_sigma_mps: float = 0.3
+    up_rate_prior_sigma_mps: float = 0.2
     level_up_rate_prior_sigma_mps: float = 0.05
     up_rate_walk_mps: float = 0.01
-    # The model's epoch variances (its log-variances) are scaled by this before they propagate.
+    # The model's epoch variances (its log-variances) are scaled by these before they propagate: planar,
+    # and up.
     model_variance_scale: float = 1.0
+    up_variance_scale: float = 0.5
     # The closed-form start of the calibration (complex least squares of the fixes' displacements on the
     # model's, epoch by epoch): once this many epochs and this much aligned displacement are in (or the
-    # fixes stop), the filter takes over; the least squares' variance is scaled by this (the epochs' errors
-    # are correlated).
+    # fixes stop), the filter takes over; the least squares' variance is scaled by these: for the scale and
+    # the up rate (the epochs' speed errors are correlated), and for the angle.
     init_min_epochs: int = 3
     init_min_m: float = 5.0
-    init_variance_scale: float = 4.0
+    init_variance_scale: float = 3.0
+    init_angle_variance_scale: float = 1.0
     # The scalar path (--model distance): the distance's 1-sigma along the heading, across it as a share of
     # the distance (the nose is not the course), and the height change's.
     distance_sigma_m: float = 0.4
@@ -125,7 +128,9 @@ class NavigationSettings:
             self.fix_max_age_s,
             self.gate_chi2,
             self.model_variance_scale,
+            self.up_variance_scale,
             self.init_variance_scale,
+            self.init_angle_variance_scale,
             self.distance_sigma_m,
             self.height_sigma_m,
         )

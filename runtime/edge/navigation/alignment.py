@@ -133,9 +133,12 @@ class Alignment:
     def ready(self) -> bool:
         """Enough epochs and displacement for the filter to take over."""
         s = self.settings
-        return self.epochs >= s.init_min_epochs and self.aligned_m >= max(
+        if self.epochs < s.init_min_epochs or self.aligned_m < max(
             s.init_min_m, MIN_ALIGNMENT_DISPLACEMENT_M
-        )
+        ):
+            return False
+        # A gain the scale limits exclude: the fixes do not show the model's motion yet (a hover).
+        return s.scale_min <= abs(self._dm / self._mm) <= s.scale_max
 
     def calibration(self) -> Calibration | None:
         """The least squares so far (None: the fixes do not show a course yet)."""
@@ -145,8 +148,9 @@ class Alignment:
         g = self._dm / self._mm
         scale = min(max(abs(g), s.scale_min), s.scale_max)
         # Per-component variance of g: the epochs' mean planar variance over sum |M|^2 (scaled: correlated).
-        var_g = s.init_variance_scale * (self._var / self.epochs) / self._mm
-        var_rel = var_g / (scale * scale)  # of the angle (rad^2) and of the log scale alike
+        var_g = (self._var / self.epochs) / self._mm
+        var_rel = s.init_variance_scale * var_g / (scale * scale)  # of the log scale
+        var_angle = s.init_angle_variance_scale * var_g / (scale * scale)  # rad^2
         prior = s.scale_prior_sigma**2
         if prior > 0:
             var_l = 1.0 / (1.0 / prior + 1.0 / var_rel)
@@ -161,4 +165,4 @@ class Alignment:
             up_rate = var_u / var_u_data * (self._up_error / self.epochs / dt)
         else:
             var_u, up_rate = 0.0, 0.0
-        return Calibration(cmath.phase(g), var_rel, log_scale, var_l, up_rate, var_u)
+        return Calibration(cmath.phase(g), var_angle, log_scale, var_l, up_rate, var_u)

@@ -20,6 +20,7 @@ def vector_motion(
     variances: tuple[float, float, float],
     psi_deg: float,
     variance_scale: float,
+    up_variance_scale: float = 1.0,
 ) -> EpochMotion:
     var_f, var_l, var_up = variances
     return rotated(
@@ -30,6 +31,6 @@ def vector_motion(
         up_m,
         var_f * variance_scale,
         var_l * variance_scale,
-        var_up * variance_scale,
+        var_up * up_variance_scale,
         psi_deg,
     )

@@ -15,9 +15,10 @@ one receiver share their errors (and the model's displacement they were moved by
 independent makes a filter over-confident. Before the filter is calibrated (its angle may be anything then),
 each epoch's fixes are checked against their own median instead (one spoofed fix cannot anchor the flight).
 
-When every fix of ``reset_after_epochs`` epochs in a row is rejected but they agree among themselves (they
-move as the model says the drone moves), it is the filter that is off: the position is re-anchored on them
-(a reset, as EKF2 resets to GNSS), and ``reset_counter`` bumped.
+When every fix of ``reset_after_epochs`` epochs in a row is rejected but they agree among themselves (each
+epoch's within the distance the drone can have flown of the one before), it is the filter that is off: the
+position is re-anchored on them and the calibration starts again from them (a reset, as EKF2 resets to
+GNSS), and ``reset_counter`` bumped.
 
 Plain Python floats throughout: a handful of fixes an epoch, where numpy's per-call cost would dominate.
 """
@@ -25,11 +26,11 @@ Plain Python floats throughout: a handful of fixes an epoch, where numpy's per-c
 from __future__ import annotations
 
 import collections
+import itertools
+import math
 from dataclasses import dataclass
 
 _EPS_S = 1e-6
-# The chi-square (2 dof) within which rejected fixes of successive epochs agree among themselves (99.9%).
-_CONSISTENT_CHI2 = 13.8
 
 # A fix as buffered: (t s, north, east, down, horizontal variance, vertical variance).
 Fix = tuple[float, float, float, float, float, float]
@@ -181,21 +182,13 @@ def combine(moved: list[Moved]) -> Measurement:
     )
 
 
-def consistent(run: list[tuple[Measurement, float, float, tuple[float, float, float]]]) -> bool:
-    """Rejected measurements of successive epochs (each with its innovation north, east and the epoch's
-    step covariance) that agree: each innovation within the chi-square of the last one, given both noises
-    and the steps between."""
-    last, last_n, last_e, _ = run[-1]
-    q_nn = q_ne = q_ee = 0.0
-    for j in range(len(run) - 2, -1, -1):
-        m, nu_n, nu_e, _ = run[j]
-        a, b, c = run[j + 1][3]  # the steps from this epoch to the last one
-        q_nn, q_ne, q_ee = q_nn + a, q_ne + b, q_ee + c
-        s_nn = m.r_nn + last.r_nn + q_nn
-        s_ne = m.r_ne + last.r_ne + q_ne
-        s_ee = m.r_ee + last.r_ee + q_ee
-        dn, de = nu_n - last_n, nu_e - last_e
-        det = s_nn * s_ee - s_ne * s_ne
-        if det <= 0 or (s_ee * dn * dn - 2 * s_ne * dn * de + s_nn * de * de) / det > _CONSISTENT_CHI2:
+def consistent(run: list[tuple[Measurement, float]]) -> bool:
+    """Rejected measurements of successive epochs (each with the most the drone can have travelled in its
+    epoch: the model's distance at the largest scale) that agree among themselves: each within that travel
+    (and three sigmas of both noises) of the one before. Whatever the filter's calibration says: when it is
+    the filter that is off (its angle wrong), the fixes still trace a drone's path."""
+    for (a, _), (b, travel_m) in itertools.pairwise(run):
+        gap = math.hypot(b.north_m - a.north_m, b.east_m - a.east_m)
+        if gap > travel_m + 3.0 * math.sqrt(0.5 * (a.r_nn + a.r_ee + b.r_nn + b.r_ee)):
             return False
     return True

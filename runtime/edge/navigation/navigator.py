@@ -280,7 +280,15 @@ class Navigator:
         variances = (sigma[0] ** 2, sigma[1] ** 2, sigma[2] ** 2)
         end_s = c.start_s + self.spec_window_s
         motion = vector_motion(
-            c.start_s, end_s, forward, left, up, variances, rel, self._nav.model_variance_scale
+            c.start_s,
+            end_s,
+            forward,
+            left,
+            up,
+            variances,
+            rel,
+            self._nav.model_variance_scale,
+            self._nav.up_variance_scale,
         )
         snap = self.filter.step(motion, self._sensor.reference_deg)
         return self._stepped(

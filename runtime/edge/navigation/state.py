@@ -74,6 +74,7 @@ class NavigationFilter:
         self.P[2][2] = math.radians(s.no_fix_angle_sigma_deg) ** 2
         self.P[3][3] = s.scale_prior_sigma**2
         u_sigma = s.up_rate_prior_sigma_mps if up_rate else s.level_up_rate_prior_sigma_mps
+        self._up_rate_prior_var = u_sigma**2
         self.down_m = 0.0
         self.up_rate_mps = 0.0
         self.p_dd, self.p_du, self.p_uu = 0.0, 0.0, u_sigma**2
@@ -94,7 +95,7 @@ class NavigationFilter:
         self.reset_counter = 0
         # The times of rejected fixes, where an evaluation asks for them (a list; None: not kept).
         self.rejected_times: list[float] | None = None
-        self._rejected_run: list[tuple[Measurement, float, float, tuple[float, float, float]]] = []
+        self._rejected_run: list[tuple[Measurement, float]] = []
         self._up_m = 0.0
         self._log_min, self._log_max = math.log(s.scale_min), math.log(s.scale_max)
         self._walk = (math.radians(s.angle_walk_deg) ** 2, s.scale_walk**2, s.up_rate_walk_mps**2)
@@ -131,8 +132,8 @@ class NavigationFilter:
         if not self.anchored and not self.calibrated:
             # No fix yet: the sensors' own heading at start, as the runtime without GNSS.
             self.x[2] = math.radians(reference_deg) if math.isfinite(reference_deg) else 0.0
-        q = self._propagate(motion)
-        self._fuse(motion.end_s, q)
+        self._propagate(motion)
+        self._fuse(motion.end_s, self.settings.scale_max * abs(motion.model_ne))
         if self.alignment is not None and self.anchored:
             self.alignment.add_epoch(motion)
             self._calibrate(motion.end_s)
@@ -196,7 +197,8 @@ class NavigationFilter:
 
     # ------------------------------------------------------------------------------------------ fixes
 
-    def _fuse(self, end_s: float, q: tuple[float, float, float]) -> None:
+    def _fuse(self, end_s: float, travel_m: float) -> None:
+        """The fixes up to ``end_s`` (``travel_m``: the most the drone can have flown this epoch)."""
         fixes = self.fixes.take(end_s)
         if not fixes:
             return
@@ -231,7 +233,7 @@ class NavigationFilter:
             if self.rejected_times is not None:
                 self.rejected_times.extend(m[7] for m, ok in zip(moved, passed, strict=True) if not ok)
         if not keep:
-            self._rejected(combine(moved), q)
+            self._rejected(combine(moved), travel_m)
             return
         self._rejected_run.clear()
         if self.alignment is not None:
@@ -296,15 +298,21 @@ class NavigationFilter:
         self.p_du = pdu - pdd * pdu / sd
         self.p_uu = puu - pdu * pdu / sd
 
-    def _rejected(self, m: Measurement, q: tuple[float, float, float]) -> None:
-        """An epoch whose every fix was rejected: a run of them that agree re-anchors the position."""
+    def _rejected(self, m: Measurement, travel_m: float) -> None:
+        """An epoch whose every fix was rejected: a run of them that agree among themselves resets the
+        filter on them: the position re-anchored, the calibration started again from these fixes on."""
         run = self._rejected_run
-        run.append((m, m.north_m - self.x[0], m.east_m - self.x[1], q))
+        run.append((m, travel_m))
         if len(run) > self.settings.reset_after_epochs:
             del run[0]
         if len(run) == self.settings.reset_after_epochs and consistent(run):
             run.clear()
             self._anchor(m)
+            s = self.settings
+            self.calibrated = False
+            self.alignment = Alignment(s, math.sqrt(self._up_rate_prior_var))
+            self.P[2][2] = max(self.P[2][2], math.radians(s.no_fix_angle_sigma_deg) ** 2)
+            self.P[3][3] = max(self.P[3][3], s.scale_prior_sigma**2)
             self.reset_counter += 1
             self.counters.gnss_resets += 1
             self.last_fused_s = m.latest_s
