@@ -35,6 +35,7 @@ COMMAND_TESTS: dict[str, tuple[str, ...]] = {
     "trainer reproduce": (
         "tests/test_reproduce.py::test_reproduce_tiny_writes_every_table_the_models_and_the_figures",
         "tests/test_displacement_cli.py::test_reproduce_only_displacement_puts_its_section_into_the_report",
+        "tests/test_displacement_cli.py::test_reproduce_only_protocols_runs_the_shipped_models_through_them",
     ),
     "trainer crossval": (
         "tests/test_trainer_cli.py::test_crossval_one_fold_writes_its_report",

@@ -1,13 +1,15 @@
 """The displacement model's trainer commands through their entry point (``trainer.cli.main``), tiny
 configs on a few real flights: `train HV displacement`, `export` of its run (+ int8) into a manifest the
-runtime runs, `crossval --model displacement` (one fold, both paths through the runtime) and
-`reproduce --only displacement` (its section put into an existing report, the rest kept)."""
+runtime runs, `crossval --model displacement` (one fold, both paths and the GNSS protocols through the
+runtime), `reproduce --only displacement` (its section put into an existing report, the rest kept) and
+`reproduce --only protocols` (the shipped models' test flights through the protocols, no training)."""
 
 from __future__ import annotations
 
 import contextlib
 import io
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -112,9 +114,21 @@ def test_crossval_displacement_one_fold_runs_both_paths(few_flights: Path, tmp_p
     for r in rows:
         assert r["models"].startswith("any-displacement") and r["scalar_models"] == scalar[r["flight"]]
         assert r["final_pct"] > 0 and r["scalar_final_pct"] > 0 and r["within_1sigma"] is not None
-    # Run again: the finished fold is reused, and the scalar crossval's rewrite keeps the section.
+        for path in ("displacement", "distance"):  # the GNSS protocols, both paths
+            p = r["protocols"][path]
+            assert set(p) >= {"A", "B", "C", "D"} and p["A"]["final_pct"] > 0 and p["D"]["jumps"] > 0
+            assert p["D"]["jumps_rejected"] <= p["D"]["jumps"] and p["B"]["fused"] > p["A"]["fused"]
+    protocols = (reports / "protocols.md").read_text()
+    assert "## Cross-validation: 2 held-out flights" in protocols and "| vertical/path_09 |" in protocols
+    assert "Targets (issue 18" in protocols and "### Scalar path" in protocols
+    # Run again: the fold's models are reused, not trained again; the same tables (its timing aside), and
+    # the scalar crossval's rewrite keeps the section.
+    manifest = next((tmp_path / "runs").rglob("manifest.json"))
+    trained_at = manifest.stat().st_mtime_ns
     run_main([*args, "--quiet"])
-    assert (reports / "crossval.md").read_text() == md
+    untimed = lambda text: re.sub(r"\(\d+ s\)", "", text)  # noqa: E731
+    assert untimed((reports / "crossval.md").read_text()) == untimed(md)
+    assert manifest.stat().st_mtime_ns == trained_at and (reports / "protocols.md").read_text() == protocols
 
 
 def test_reproduce_only_displacement_puts_its_section_into_the_report(few_flights: Path, tmp_path) -> None:
@@ -137,3 +151,25 @@ def test_reproduce_only_displacement_puts_its_section_into_the_report(few_flight
     assert set(blob["test_flights"]) == {"horizontal_04", "vertical_09"} and blob["tiny"] is True
     names = {e.name for e in read_manifest(models)}
     assert {"any-displacement", "horizontal-distance", "vertical-height"} <= names
+
+
+def test_reproduce_only_protocols_runs_the_shipped_models_through_them(tmp_path: Path) -> None:
+    """No training: the test flights through the runtime on both paths (paper_tables.md's displacement
+    section) and through protocols A-D (protocols.md, a plot per test flight)."""
+    reports = tmp_path / "reports"
+    reports.mkdir()
+    (reports / "paper_tables.md").write_text("# tables\n\nthe paper's\n\n## Figures\n\n![a](a.png)\n")
+    args = ["reproduce", "--only", "protocols", "--quiet", "--models", str(ROOT / "models")]
+    run_main([*args, "--flights", str(FLIGHTS), "--reports", str(reports)])
+    text = (reports / "protocols.md").read_text()
+    assert text.startswith("# Navigating with GNSS while it lasts") and "## The paper's test flights" in text
+    for key in ("horizontal_04", "vertical_09"):
+        assert (reports / f"protocols_{key}.png").stat().st_size > 10_000
+    assert "| horizontal/path_04 | 4 | 40 |" in text and "B on test flight vertical_09" in text
+    blob = json.loads((reports / "paper_tables.json").read_text())["displacement"]
+    assert set(blob["protocols"]) == {"horizontal_04", "vertical_09"}
+    assert (
+        blob["protocols"]["horizontal_04"]["D"]["jumps_rejected"]
+        == blob["protocols"]["horizontal_04"]["D"]["jumps"]
+    )
+    assert "Displacement path (the runtime's default)" in (reports / "paper_tables.md").read_text()

@@ -285,6 +285,30 @@ def reproduce_displacement(settings: ReproduceSettings, command: str) -> Path:
     return md
 
 
+def reproduce_protocols(settings: ReproduceSettings) -> Path:
+    """``--only protocols``: the shipped models as they are (no training): the test flights through the
+    runtime on both paths (the displacement section of paper_tables.md) and the GNSS protocols A-D
+    (reports/protocols.md, plots)."""
+    import json
+
+    from trainer.displacement_report import splice, test_blob, test_flights, write_test_section
+
+    if not (Path(settings.models_dir) / "manifest.json").is_file():
+        raise QuadnetError(f"no models in {settings.models_dir}: run `trainer reproduce` first")
+    t0 = time.perf_counter()
+    tests = test_flights(settings.models_dir, settings.flights_dir)
+    md = Path(settings.reports_dir) / "paper_tables.md"
+    splice(md, write_test_section(settings.reports_dir, tests), before="## Figures")
+    path = Path(settings.reports_dir) / "paper_tables.json"
+    blob = json.loads(path.read_text()) if path.is_file() else {}
+    section = blob.setdefault("displacement", {})
+    section["test_flights"] = test_blob(tests)
+    section["protocols"] = write_protocols(settings)
+    section["protocols_seconds"] = round(time.perf_counter() - t0, 1)
+    path.write_text(json.dumps(blob, indent=1, default=str))
+    return Path(settings.reports_dir) / "protocols.md"
+
+
 def write_protocols(settings: ReproduceSettings) -> dict:
     """The GNSS protocols A-D on the test flights with the shipped models (reports/protocols.md, plots);
     returns their figures."""
@@ -319,10 +343,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--reuse-runs", action="store_true", help="skip the runs already finished in --runs")
     p.add_argument(
         "--only",
-        choices=("displacement",),
+        choices=("displacement", "protocols"),
         default=None,
         help="displacement: train and export the displacement model only (the scalar models of --models "
-        "stay), run the test flights on both paths and put its section into the existing report",
+        "stay), run the test flights on both paths and put its section into the existing report; "
+        "protocols: no training, the shipped models' test flights through the runtime on both paths and "
+        "the GNSS protocols A-D (reports/protocols.md)",
     )
     p.set_defaults(run=run)
 
@@ -347,6 +373,8 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.only == "displacement":
         report = reproduce_displacement(settings, args.command_line)
+    elif args.only == "protocols":
+        report = reproduce_protocols(settings)
     else:
         report = reproduce(settings, args.command_line)
     print(f"wrote {report}")
