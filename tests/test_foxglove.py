@@ -59,9 +59,11 @@ def test_every_chunk_of_every_shipped_log_has_message_indexes() -> None:
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A real run through the entry point: flight 4 replayed at --max, recorded, with a geodetic origin."""
+    """A real run through the entry point: flight 4 replayed at --max with every fix (a recording holds the
+    fixes the runtime got), recorded, with a geodetic origin."""
     out = tmp_path_factory.mktemp("foxglove") / "run.mcap"
     args = ["--models", str(need_models()), "--mode", "rda", "--replay", str(need_flight(HORIZONTAL_04))]
+    args += ["--gnss-window", "all"]
     assert runtime.cli.main([*args, "--max", "--quiet", "--record", str(out), "--origin", ORIGIN]) == 0
     return out
 

@@ -29,6 +29,7 @@ from _runtime_support import (
 )
 
 from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuSample, PositionEstimate, Vector3
+from runtime.core.protocols import DATASET_GNSS_WINDOW_S
 from runtime.core.topics import imu_id_from_topic, key
 from runtime.edge.inference import load_models
 from runtime.edge.navigation.navigator import Estimate
@@ -212,7 +213,12 @@ def test_a_recorded_run_replayed_gives_the_same_estimates(rda_run: Pipeline, tmp
     recorded = read_flight(rda_run.recording)
     source = read_flight(HORIZONTAL_04)
     assert {k: len(v) for k, v in recorded.imus.items()} == {k: len(v) for k, v in source.imus.items()}
-    assert recorded.truth is not None and len(recorded.truth) == len(source.truth)
+    # The fixes the replay published (a dataset log's: its first 5 s), which a replay of the recording
+    # publishes all of (a recording's every fix): the runtime sees the same fixes again.
+    assert recorded.truth is not None and source.truth is not None
+    t0 = min(int(source.truth.log_time_ns[0]), *(int(i.log_time_ns[0]) for i in source.imus.values()))
+    first_5_s = (source.truth.log_time_ns - t0) / 1e9 < DATASET_GNSS_WINDOW_S
+    assert len(recorded.truth) == int(first_5_s.sum()) == 50
     first = recorded_estimates(rda_run.recording)
     assert [e.epoch for e in first] == [m.epoch for m in rda_run.received]
     again = tmp_path / "again.mcap"
