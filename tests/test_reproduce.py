@@ -32,7 +32,12 @@ def test_reproduce_tiny_writes_every_table_the_models_and_the_figures(tmp_path):
     pngs = ("fig7_D3-distance", "fig7_D4-height", "trajectory_horizontal", "trajectory_vertical")
     for png in (*pngs, "trajectory_displacement_horizontal_04", "trajectory_displacement_vertical_09"):
         assert (tmp_path / "reports" / f"{png}.png").stat().st_size > 10_000
+    # The GNSS protocols on the test flights (reports/protocols.md, a plot per flight).
+    assert "## The paper's test flights" in (tmp_path / "reports" / "protocols.md").read_text()
+    for key in ("horizontal_04", "vertical_09"):
+        assert (tmp_path / "reports" / f"protocols_{key}.png").stat().st_size > 10_000
     blob = json.loads((tmp_path / "reports" / "paper_tables.json").read_text())
+    assert set(blob["displacement"]["protocols"]) == {"horizontal_04", "vertical_09"}
     assert set(blob["runs"]) == {
         "D1-distance", "D2-distance", "D2-height", "D3-distance", "D4-distance", "D4-height",
         "D3-distance-nooffset",

@@ -3,7 +3,8 @@ sections of ``reports/paper_tables.md`` and ``reports/crossval.md``, and the tes
 
 A flight is run twice with the same models directory: the runtime's default (the displacement model, the
 height model's up on vertical flights) and ``--model distance`` (the paper's scalar path), both with RDA of
-every healthy IMU and the sensor heading, aligned on the first seconds of truth as the runtime does.
+every healthy IMU and the sensor heading, through the runtime's navigation filter with the fixes of the first
+5 s (a dataset replay's default, protocol A; the other protocols: ``trainer.protocols``).
 
 The issue's targets (``TARGETS``) are checked where the figures are made; where one is missed the section
 says by how much, and what the validation study tried (``TRIED``) and found the floor to be (``FLOOR``):
@@ -29,7 +30,8 @@ BEGIN, END = "<!-- displacement: begin -->", "<!-- displacement: end -->"
 # What the validation study found (4 folds by flight over the 36 four-IMU non-test flights, 2 members, 10
 # epochs unless said; the test flights never used); quoted, not re-measured, in the reports.
 FLOOR = (
-    "The floor (perfect per-epoch labels through the runtime's own heading and 5 s alignment, non-test "
+    "The floor (perfect per-epoch labels through the runtime's own heading and the 5 s alignment before the "
+    "filter, non-test "
     "flights, the study's figures): a perfect scalar distance laid along the heading still ends 22.5% "
     "(median over 24 horizontal flights, up to 81%) and 4.5% / 11.1% (vertical 4-IMU / IMU-1 flights) off, "
     "because a quadrotor's nose is not its course; perfect displacement vectors in this label frame end 0.0% "
@@ -186,10 +188,11 @@ def test_section(tests: dict[str, dict[str, Any]], figures: list[Path]) -> list[
         "## Displacement path (the runtime's default): test flights",
         "",
         "The shipped `any-displacement` model (one joint model for horizontal and vertical flights, 4 "
-        "members, trained on every non-test flight; on vertical flights the height model gives the up axis, "
-        "its up rate calibrated on the first 5 s of truth) against the paper's scalar path (`--model "
-        "distance`) on the same flights, both through the runtime's offline runner: RDA of 4 IMUs, sensor "
-        "heading, aligned on the first 5 s of truth. Planar norm RMSE: the vector's per-epoch planar norm "
+        "members, trained on every non-test flight; on vertical flights the height model gives the up axis) "
+        "against the paper's scalar path (`--model distance`) on the same flights, both through the "
+        "runtime's offline runner and its navigation filter: RDA of 4 IMUs, sensor heading, GNSS for the "
+        "first 5 s (protocol A; the others in [protocols.md](protocols.md)). Planar norm RMSE: the vector's "
+        "per-epoch planar norm "
         "against the distance label, beside the scalar distance model's RMSE. Within 1 sigma: share of "
         "epochs whose "
         "error (forward, left, up, in the label frame) is inside the model's 1-sigma.",
@@ -250,7 +253,8 @@ def crossval_section(result: dict[str, Any]) -> list[str]:
         f"on the other flights of both folders, and the scalar models of today's recipe "
         f"({result['scalar_members']} member(s) per fold: distance per folder, height on vertical) on the "
         f"same flights. Each held-out flight then runs through the runtime's offline runner on both paths "
-        f"(RDA of every healthy IMU, sensor heading, 5 s truth alignment): final planar error as % of the "
+        f"(RDA of every healthy IMU, sensor heading, the navigation filter with GNSS for the first 5 s: "
+        f"protocol A, the others in protocols.md): final planar error as % of the "
         f"distance flown, RMS position error, final down error; the per-epoch RMSE of the vector's planar "
         f"norm against the scalar model's; the share of epochs within 1 sigma per axis (epoch-weighted). "
         f"Made by "
@@ -296,19 +300,6 @@ def crossval_section(result: dict[str, Any]) -> list[str]:
             + ("met" if a["norm_rmse_m"] <= a["scalar_rmse_m"] else "missed"),
             f"- calibration: {_within_verdict(a['within_1sigma'])}",
         ]
-        # On vertical flights both paths take the up from the same fold's height model; the displacement
-        # path adds the up-rate offset calibrated on the first 5 s of truth, so the difference is its effect.
-        effect = [
-            f"{name}: {_f(f['down_median_m'])} m with it, {_f(f['scalar_down_median_m'])} m without "
-            + ("(better)" if f["down_median_m"] < f["scalar_down_median_m"] else "(worse)")
-            for name, f in figures.items()
-            if name.startswith("vertical") and f["down_median_m"] is not None
-        ]
-        if effect:
-            lines.append(
-                "- the 5 s up-rate offset is the only difference in the down error (both paths take the up "
-                "from the fold's height model); median down error " + "; ".join(effect)
-            )
     lines += [
         "",
         FLOOR,

@@ -544,6 +544,7 @@ def write_crossval_protocols(reports_dir: Path, result: dict[str, Any]) -> Path:
                 )
             lines += ["", "#### Per flight (displacement path)", "", *per_flight_table(prow), ""]
     result["protocols"] = figures
+    Path(reports_dir).mkdir(parents=True, exist_ok=True)
     path = Path(reports_dir) / PROTOCOLS_MD
     _splice(path, CROSSVAL_BEGIN, CROSSVAL_END, lines)
     (Path(reports_dir) / "protocols_crossval.json").write_text(
@@ -607,6 +608,7 @@ def plot_test_flight(reports_dir: Path, key: str, row: dict[str, Any]) -> Path:
 def write_test_protocols(reports_dir: Path, tests: dict[str, dict[str, Any]], models: str) -> Path:
     """reports/protocols.md, its test-flight section (the shipped models), with a plot per flight."""
     reports_dir = Path(reports_dir)
+    reports_dir.mkdir(parents=True, exist_ok=True)
     figures = [plot_test_flight(reports_dir, key, row) for key, row in tests.items()]
     rows = list(tests.values())
     g = group(rows)

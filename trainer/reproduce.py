@@ -226,7 +226,7 @@ def reproduce(settings: ReproduceSettings, command: str = "trainer reproduce") -
     t3 = time.perf_counter()
     traj = trajectories(settings)
     displacement = test_flights(settings.models_dir, settings.flights_dir)
-    write_protocols(settings)
+    protocols = write_protocols(settings)
     timings["trajectories_s"] = time.perf_counter() - t3
     summaries = {name: read_summary(path).to_json() for name, path in runs.items()}
     disp_summary = _displacement_summary(disp_run)
@@ -234,7 +234,7 @@ def reproduce(settings: ReproduceSettings, command: str = "trainer reproduce") -
     # the figures took.
     timings["train_s"] = sum(sum(s["seconds"].values()) for s in (*summaries.values(), disp_summary))
     timings["total_s"] = sum(timings.values())
-    return write_report(
+    report = write_report(
         settings.reports_dir,
         summaries,
         shipped,
@@ -244,6 +244,13 @@ def reproduce(settings: ReproduceSettings, command: str = "trainer reproduce") -
         settings.tiny,
         displacement=(displacement, disp_summary),
     )
+    import json
+
+    path = Path(settings.reports_dir) / "paper_tables.json"
+    blob = json.loads(path.read_text())
+    blob.setdefault("displacement", {})["protocols"] = protocols
+    path.write_text(json.dumps(blob, indent=1, default=str))
+    return report
 
 
 def _displacement_summary(run_dir: Path) -> dict:
