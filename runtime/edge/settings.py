@@ -81,7 +81,7 @@ class NavigationSettings:
     fix_buffer: int = 256
     # What moving a fix along the model's displacement adds to its noise, beyond that displacement's own
     # variance (the path within an epoch is not straight): 1-sigma per second moved, m/s.
-    fix_shift_sigma_mps: float = 1.0
+    fix_shift_sigma_mps: float = 3.0
     # The innovation gate: a fix whose innovation (north, east, down) has a chi-square (3 dof) over this
     # against its covariance is rejected and counted (25: beyond about 4.4 sigma).
     gate_chi2: float = 25.0
@@ -94,6 +94,9 @@ class NavigationSettings:
     angle_walk_deg: float = 2.0
     scale_walk: float = 0.04
     scale_prior_sigma: float = 0.15
+    # > 0: the log scale reverts to 0 (the model's own speed) with this time constant, its prior the
+    # stationary spread (an Ornstein-Uhlenbeck process; 0: a random walk only).
+    scale_time_constant_s: float = 40.0
     scale_min: float = 0.5
     scale_max: float = 2.0
     no_fix_angle_sigma_deg: float = 45.0
@@ -149,6 +152,7 @@ class NavigationSettings:
             self.up_rate_walk_mps,
             self.init_min_m,
             self.distance_across_share,
+            self.scale_time_constant_s,
         )
         if not all(math.isfinite(v) and v >= 0 for v in at_least_zero):
             raise QuadnetError("navigation settings: noise values must be finite numbers >= 0")

@@ -99,6 +99,7 @@ class NavigationFilter:
         self._up_m = 0.0
         self._log_min, self._log_max = math.log(s.scale_min), math.log(s.scale_max)
         self._walk = (math.radians(s.angle_walk_deg) ** 2, s.scale_walk**2, s.up_rate_walk_mps**2)
+        self._scale_prior_var = s.scale_prior_sigma**2
         self._vh = s.default_fix_sigma_m**2
         self._vv = s.default_fix_vertical_sigma_m**2
 
@@ -177,7 +178,19 @@ class NavigationFilter:
         P[1] = [p01 + q[1], p11 + q[2], p12, p13]
         p2[0], p2[1], p3[0], p3[1] = p02, p12, p03, p13
         p2[2] += walk_a * elapsed
-        p3[3] += walk_s * elapsed
+        tau = self.settings.scale_time_constant_s
+        if tau > 0:
+            # The log scale reverts to the model's own (0) with this time constant: its prior is the
+            # process's stationary spread (a model unbiased over flights, whose speed bias wanders within
+            # one but does not persist).
+            phi = math.exp(-elapsed / tau)
+            x[3] *= phi
+            for j in range(3):
+                P[j][3] *= phi
+                p3[j] *= phi
+            p3[3] = phi * phi * p3[3] + self._scale_prior_var * (1.0 - phi * phi) + walk_s * elapsed
+        else:
+            p3[3] += walk_s * elapsed
         # Vertical: down -= up + bias * dt.
         up = m.up_m + self.up_rate_mps * dt
         self.down_m -= up
