@@ -68,13 +68,18 @@ class FixBuffer:
     def take(self, until_s: float) -> list[Fix]:
         """The fixes at or before ``until_s``, out of the buffer."""
         fixes = self.fixes
-        limit = until_s + _EPS_S
-        if not fixes or min(f[0] for f in fixes) > limit:
+        if not fixes:
             return []
+        limit = until_s + _EPS_S
+        if max(f[0] for f in fixes) <= limit:  # the common case: every fix is due
+            due = list(fixes)
+            fixes.clear()
+            return due
         due = [f for f in fixes if f[0] <= limit]
-        rest = [f for f in fixes if f[0] > limit]
-        fixes.clear()
-        fixes.extend(rest)
+        if due:
+            rest = [f for f in fixes if f[0] > limit]
+            fixes.clear()
+            fixes.extend(rest)
         return due
 
 
@@ -111,19 +116,34 @@ class EpochHistory:
         """The fix moved to ``end_s`` by each epoch's step for the share of it after the fix, with the
         steps' covariance (that share of it: conservative) and the path-not-straight term added."""
         t, north, east, down, vh, vv = fix
-        sn = se = qnn = qne = qee = up = vup = 0.0
-        for t0, t1, dn, de, q_nn, q_ne, q_ee, du, v_up, _, _ in reversed(self.steps):
-            if t1 <= t:
-                break
-            span = t1 - t0
-            frac = 1.0 if t <= t0 else (t1 - t) / span if span > 0 else 0.0
-            sn += frac * dn
-            se += frac * de
-            qnn += frac * q_nn
-            qne += frac * q_ne
-            qee += frac * q_ee
-            up += frac * du
-            vup += frac * v_up
+        steps = self.steps
+        last = steps[-1] if steps else None
+        if last is not None and last[0] <= t < last[1]:  # the common case: a fix of the closing epoch
+            t0, t1, dn, de, q_nn, q_ne, q_ee, du, v_up = last[:9]
+            frac = (t1 - t) / (t1 - t0)
+            sn, se, qnn, qne, qee, up, vup = (
+                frac * dn,
+                frac * de,
+                frac * q_nn,
+                frac * q_ne,
+                frac * q_ee,
+                frac * du,
+                frac * v_up,
+            )
+        else:
+            sn = se = qnn = qne = qee = up = vup = 0.0
+            for t0, t1, dn, de, q_nn, q_ne, q_ee, du, v_up, _, _ in reversed(steps):
+                if t1 <= t:
+                    break
+                span = t1 - t0
+                frac = 1.0 if t <= t0 else (t1 - t) / span if span > 0 else 0.0
+                sn += frac * dn
+                se += frac * de
+                qnn += frac * q_nn
+                qne += frac * q_ne
+                qee += frac * q_ee
+                up += frac * du
+                vup += frac * v_up
         extra = shift_sigma_mps * (end_s - t)
         extra *= extra
         return (

@@ -117,7 +117,6 @@ class Navigator:
         self._ahrs = AhrsHeading(spec.sample_rate_hz) if settings.heading == "ahrs" else None
         self.spec_window_s = spec.window_s
         self._model = models.label if models is not None else ""
-        self._vector = models is not None and models.vector
         self._nav = settings.navigation
         # A vertical flight's up rate may be biased (a steady climb is hardly visible in 1 s of IMU data).
         vertical = models is not None and models.trajectory == "vertical"
@@ -186,6 +185,10 @@ class Navigator:
             degraded=True,
             status="no estimate: no IMU covered the epoch (" + "; ".join(problems) + ")",
             valid=False,
+            source=f.source,
+            gnss_fused=f.gnss_fused,
+            gnss_rejected=f.gnss_rejected,
+            reset_counter=f.reset_counter,
             model=self._model,
         )
 
