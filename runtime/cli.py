@@ -38,6 +38,7 @@ COMMAND_MODULES = (
     "runtime.bench.command",
     "runtime.bridge.command",
     "runtime.edge.recover_command",
+    "runtime.mavlink.command",
 )
 
 

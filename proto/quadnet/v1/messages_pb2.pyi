@@ -247,3 +247,67 @@ class BridgeSensorStatus(_message.Message):
     firmware: str
     detail: str
     def __init__(self, imu_id: _Optional[int] = ..., address: _Optional[str] = ..., state: _Optional[_Union[BridgeSensorStatus.State, str]] = ..., connected: _Optional[bool] = ..., rate_hz: _Optional[float] = ..., samples: _Optional[int] = ..., gaps: _Optional[int] = ..., battery_percent: _Optional[int] = ..., charging: _Optional[bool] = ..., low_battery: _Optional[bool] = ..., payload: _Optional[str] = ..., mtu: _Optional[int] = ..., synced: _Optional[bool] = ..., reconnects: _Optional[int] = ..., clock_breaks: _Optional[int] = ..., duplicates: _Optional[int] = ..., truncated: _Optional[int] = ..., firmware: _Optional[str] = ..., detail: _Optional[str] = ...) -> None: ...
+
+class MavlinkStatus(_message.Message):
+    __slots__ = ("drone_id", "timestamp_ns", "state", "connection", "autopilot_system_id", "autopilot_component_id", "autopilot", "heartbeat_age_s", "reconnects", "fixes_received", "fixes_published", "fixes_dropped", "estimates_received", "estimates_sent", "estimates_dropped", "bad_data", "foreign_messages", "home_latitude_deg", "home_longitude_deg", "home_altitude_msl_m", "output", "reset_counter", "detail")
+    class FixesDroppedEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: int
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[int] = ...) -> None: ...
+    class EstimatesDroppedEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: int
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[int] = ...) -> None: ...
+    DRONE_ID_FIELD_NUMBER: _ClassVar[int]
+    TIMESTAMP_NS_FIELD_NUMBER: _ClassVar[int]
+    STATE_FIELD_NUMBER: _ClassVar[int]
+    CONNECTION_FIELD_NUMBER: _ClassVar[int]
+    AUTOPILOT_SYSTEM_ID_FIELD_NUMBER: _ClassVar[int]
+    AUTOPILOT_COMPONENT_ID_FIELD_NUMBER: _ClassVar[int]
+    AUTOPILOT_FIELD_NUMBER: _ClassVar[int]
+    HEARTBEAT_AGE_S_FIELD_NUMBER: _ClassVar[int]
+    RECONNECTS_FIELD_NUMBER: _ClassVar[int]
+    FIXES_RECEIVED_FIELD_NUMBER: _ClassVar[int]
+    FIXES_PUBLISHED_FIELD_NUMBER: _ClassVar[int]
+    FIXES_DROPPED_FIELD_NUMBER: _ClassVar[int]
+    ESTIMATES_RECEIVED_FIELD_NUMBER: _ClassVar[int]
+    ESTIMATES_SENT_FIELD_NUMBER: _ClassVar[int]
+    ESTIMATES_DROPPED_FIELD_NUMBER: _ClassVar[int]
+    BAD_DATA_FIELD_NUMBER: _ClassVar[int]
+    FOREIGN_MESSAGES_FIELD_NUMBER: _ClassVar[int]
+    HOME_LATITUDE_DEG_FIELD_NUMBER: _ClassVar[int]
+    HOME_LONGITUDE_DEG_FIELD_NUMBER: _ClassVar[int]
+    HOME_ALTITUDE_MSL_M_FIELD_NUMBER: _ClassVar[int]
+    OUTPUT_FIELD_NUMBER: _ClassVar[int]
+    RESET_COUNTER_FIELD_NUMBER: _ClassVar[int]
+    DETAIL_FIELD_NUMBER: _ClassVar[int]
+    drone_id: str
+    timestamp_ns: int
+    state: str
+    connection: str
+    autopilot_system_id: int
+    autopilot_component_id: int
+    autopilot: str
+    heartbeat_age_s: float
+    reconnects: int
+    fixes_received: int
+    fixes_published: int
+    fixes_dropped: _containers.ScalarMap[str, int]
+    estimates_received: int
+    estimates_sent: int
+    estimates_dropped: _containers.ScalarMap[str, int]
+    bad_data: int
+    foreign_messages: int
+    home_latitude_deg: float
+    home_longitude_deg: float
+    home_altitude_msl_m: float
+    output: str
+    reset_counter: int
+    detail: str
+    def __init__(self, drone_id: _Optional[str] = ..., timestamp_ns: _Optional[int] = ..., state: _Optional[str] = ..., connection: _Optional[str] = ..., autopilot_system_id: _Optional[int] = ..., autopilot_component_id: _Optional[int] = ..., autopilot: _Optional[str] = ..., heartbeat_age_s: _Optional[float] = ..., reconnects: _Optional[int] = ..., fixes_received: _Optional[int] = ..., fixes_published: _Optional[int] = ..., fixes_dropped: _Optional[_Mapping[str, int]] = ..., estimates_received: _Optional[int] = ..., estimates_sent: _Optional[int] = ..., estimates_dropped: _Optional[_Mapping[str, int]] = ..., bad_data: _Optional[int] = ..., foreign_messages: _Optional[int] = ..., home_latitude_deg: _Optional[float] = ..., home_longitude_deg: _Optional[float] = ..., home_altitude_msl_m: _Optional[float] = ..., output: _Optional[str] = ..., reset_counter: _Optional[int] = ..., detail: _Optional[str] = ...) -> None: ...
