@@ -30,7 +30,7 @@ HEADING_TOL_DEG = 1e-3
 MODELS = ROOT / "models"
 FLIGHTS = ROOT / "data" / "flights"
 HORIZONTAL_04 = FLIGHTS / "horizontal" / "path_04.mcap"
-SUBCOMMANDS = ("replay", "bench", "bridge", "router", "recover")
+SUBCOMMANDS = ("replay", "bench", "bridge", "router", "recover", "mavlink")
 
 
 def need_models() -> Path:

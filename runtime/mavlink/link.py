@@ -116,7 +116,8 @@ class Link:
             self.transport.close()
             self.transport = None
         if self.state == "connected":
-            self._set_state("lost", f"link lost: {why}")
+            self.state = "lost"
+            why = f"link lost: {why}"
         self._retry_later(why)
 
     def close(self) -> None:
@@ -173,6 +174,8 @@ class Link:
             if not self.endpoint.datagrams:
                 self._stream = _decoder()
             return []
+        if self.endpoint.datagrams and decoder.buf_len() > 0:
+            self.bad_data += 1  # a datagram ending inside a frame: cut short, or garbage that looks like one
         good = []
         for msg in messages:
             if msg.get_type() == "BAD_DATA":
