@@ -61,6 +61,11 @@ COMMAND_TESTS: dict[str, tuple[str, ...]] = {
         "tests/test_bridge_e2e.py::test_scan_lists_the_dots_in_range",
     ),
     "runtime recover": ("tests/test_recover.py::test_runtime_recover_makes_a_complete_log_that_replays",),
+    "runtime mavlink": (
+        "tests/test_mavlink.py::test_help_through_the_entry_point_says_the_connection_strings",
+        "tests/test_mavlink_live.py::test_the_link_down_5_s_and_back",
+        "tests/test_mavlink_live.py::test_vision_position_estimate_and_ardupilot_source_switching",
+    ),
 }
 
 
