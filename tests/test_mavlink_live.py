@@ -116,9 +116,10 @@ def test_every_fix_reaches_the_truth_topic_and_the_runtime(loop: LoopRun) -> Non
 
 def test_the_estimates_come_back_as_odometry_one_per_epoch_field_by_field(loop: LoopRun) -> None:
     positions = [p for _t, p in loop.positions]
-    odometry = [m for _t, m in loop.odometry]
+    ends = {p.window_end_ns // 1000 for p in positions}
+    odometry = [m for _t, m in loop.odometry if m.time_usec in ends]
     assert [p.epoch for p in positions] == list(range(len(positions))) and len(positions) >= 38
-    assert len(odometry) == len(positions)
+    assert len(odometry) == len(positions)  # one per epoch, in order (the poses between: the next test)
     f32 = lambda v: float(np.float32(v))  # noqa: E731  (MAVLink floats)
     for p, m in zip(positions, odometry, strict=True):
         assert m.get_srcSystem() == 1 and m.get_srcComponent() == 197
@@ -141,6 +142,36 @@ def test_the_estimates_come_back_as_odometry_one_per_epoch_field_by_field(loop: 
     final = loop.statuses[-1]
     assert final.estimates_received == final.estimates_sent == len(positions)
     assert not final.estimates_dropped
+
+
+def test_between_epochs_the_last_pose_moves_on_by_its_velocity(loop: LoopRun) -> None:
+    """The autopilots fuse no external position slower than 4-5 Hz: between epochs (here 1/4 s apart at
+    4x) the last epoch's position moved on by the last epoch's velocity, its variance grown."""
+    positions = [p for _t, p in loop.positions]
+    by_end = {p.window_end_ns // 1000: p for p in positions}
+    between = [m for _t, m in loop.odometry if m.time_usec not in by_end]
+    assert len(between) == loop.statuses[-1].poses_between_sent >= len(positions) // 2
+    ends = sorted(by_end)
+    checked = 0
+    for m in between:
+        k = int(np.searchsorted(ends, m.time_usec)) - 1
+        assert k >= 1, "nothing is sent before two epochs give a velocity"
+        a, b = by_end[ends[k - 1]], by_end[ends[k]]
+        if a.reset_counter != b.reset_counter:
+            continue
+        dt_s = (m.time_usec - ends[k]) / 1e6
+        assert 0 < dt_s <= 1.5
+        span_s = (ends[k] - ends[k - 1]) / 1e6
+        for got, pa, pb in (
+            (m.x, a.north_m, b.north_m),
+            (m.y, a.east_m, b.east_m),
+            (m.z, a.down_m, b.down_m),
+        ):
+            assert got == pytest.approx(pb + (pb - pa) / span_s * dt_s, abs=2e-3)
+        assert m.pose_covariance[0] >= float(np.float32(b.position_sigma_m.x**2))
+        assert m.reset_counter == b.reset_counter % 256
+        checked += 1
+    assert checked >= len(between) - 2
 
 
 def test_garbage_on_the_port_is_counted_and_costs_nothing(loop: LoopRun) -> None:
@@ -344,7 +375,9 @@ def test_vision_position_estimate_and_ardupilot_source_switching() -> None:
     ArduPilot for EKF source set 2 when the estimates turn to dead reckoning, 1 when back on GNSS."""
     port = free_udp_port()
     with hub() as h:
-        proc = mavlink_proc(h, f"udpin:127.0.0.1:{port}", "--output", "vision", "--source-switch")
+        proc = mavlink_proc(
+            h, f"udpin:127.0.0.1:{port}", "--output", "vision", "--source-switch", "--rate-hz", "0"
+        )
         ap = EmulatedAutopilot(f"udpout:127.0.0.1:{port}", autopilot=mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA)
         with ap:
             h.wait_state("connected")

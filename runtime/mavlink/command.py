@@ -63,6 +63,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "ArduPilot (default %(default)s)",
     )
     parser.add_argument(
+        "--rate-hz",
+        type=float,
+        default=DEFAULTS.rate_hz,
+        metavar="HZ",
+        help="poses per second to the autopilot: each epoch's, and between them the last one moved on by "
+        "its velocity (PX4 fuses no external vision slower than 5 Hz, ArduPilot asks for 4 Hz); 0: one "
+        "per epoch (default %(default)s)",
+    )
+    parser.add_argument(
         "--estimator-type",
         choices=list(ESTIMATOR_TYPES),
         default=DEFAULTS.estimator_type,
@@ -161,6 +170,7 @@ def settings_of(args: argparse.Namespace) -> MavlinkSettings:
         source_switch=args.source_switch,
         link_timeout_s=args.link_timeout_s,
         heartbeat_period_s=args.heartbeat_s,
+        rate_hz=args.rate_hz,
         zenoh=zenoh_settings(args),
     )
 

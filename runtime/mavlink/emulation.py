@@ -239,12 +239,13 @@ class EmulatedAutopilot:
                 "satellites_visible": 0,
                 **fields,
             }
+            sent_ns = time.time_ns()  # before the send: the far end may have it before this thread runs again
             conn.mav.gps_raw_int_send(time_usec, **full)
             with self.lock:
                 if fix is None:
                     self.received.no_fix_sent += 1
                 else:
-                    self.received.fixes_sent.append((time.time_ns(), fix, {**full, "time_usec": time_usec}))
+                    self.received.fixes_sent.append((sent_ns, fix, {**full, "time_usec": time_usec}))
 
     def _record(self, msg: Any, conn: Any) -> None:
         kind = msg.get_type()

@@ -64,6 +64,9 @@ class Pose:
     quality: int
     reset_counter: int  # 0..255
     source: str  # the estimate's source ("gnss", "dead_reckoning", "initializing", "" before the filter)
+    # The epoch's own 1-sigma (north/east from the planar, down from the up axis), m: what one more second
+    # of dead reckoning adds at most; NaN without one (the scalar path).
+    step_sigma_m: tuple[float, float] = (NAN, NAN)
 
 
 def urt_index(i: int, j: int) -> int:
@@ -150,6 +153,8 @@ class EstimateBoundary:
                 self.local_resets += 1
         self._last = (epoch, end_ns)
         cov = pose_covariance(msg)
+        ds = msg.delta_sigma_m
+        step = (math.hypot(ds.x, ds.y), ds.z) if msg.HasField("delta_sigma_m") else (NAN, NAN)
         return Pose(
             time_usec=end_ns // 1000,
             north_m=n,
@@ -159,8 +164,66 @@ class EstimateBoundary:
             quality=quality_of(cov, self.quality_reference_m),
             reset_counter=(msg.reset_counter + self.local_resets) % 256,
             source=msg.source,
+            step_sigma_m=step if all(math.isfinite(v) and 0 <= v < 1e3 for v in step) else (NAN, NAN),
         )
 
     def _drop(self, reason: str) -> None:
         self.counters.dropped[reason] += 1
         return None
+
+
+class Propagator:
+    """Poses between epochs, at the rate the autopilots' external-navigation fusion needs (PX4's EKF2 starts
+    fusing only samples under 0.2 s apart and stops after 0.4 s without one; ArduPilot asks for 4 Hz and
+    more): the last epoch's position moved on by its velocity over the last epoch, its variance grown by the
+    epoch's own per-second variance. Only with a velocity (two epochs of one reset counter, under 2 s
+    apart), and never past ``max_hold_s`` after the last epoch: a runtime that stopped is a silence the
+    autopilot notices, not a trajectory made up."""
+
+    def __init__(self, max_hold_s: float = 1.5, reference_m: float = 1.0) -> None:
+        self.max_hold_s = max_hold_s
+        self.reference_m = reference_m
+        self._last: Pose | None = None
+        self._velocity: tuple[float, float, float] | None = None
+
+    @property
+    def last(self) -> Pose | None:
+        return self._last
+
+    def update(self, pose: Pose) -> None:
+        last, self._last = self._last, pose
+        self._velocity = None
+        if last is None or last.reset_counter != pose.reset_counter:
+            return
+        dt_s = (pose.time_usec - last.time_usec) / 1e6
+        if 0.05 <= dt_s <= 2.0:
+            self._velocity = (
+                (pose.north_m - last.north_m) / dt_s,
+                (pose.east_m - last.east_m) / dt_s,
+                (pose.down_m - last.down_m) / dt_s,
+            )
+
+    def at(self, time_usec: int) -> Pose | None:
+        last, v = self._last, self._velocity
+        if last is None or v is None:
+            return None
+        dt_s = (time_usec - last.time_usec) / 1e6
+        if not 0 < dt_s <= self.max_hold_s:
+            return None
+        cov = list(last.covariance)
+        if math.isfinite(cov[0]):
+            h, z = (0.0 if not math.isfinite(s) else (s * dt_s) ** 2 for s in last.step_sigma_m)
+            cov[urt_index(0, 0)] += h
+            cov[urt_index(1, 1)] += h
+            cov[urt_index(2, 2)] += z
+        return Pose(
+            time_usec=time_usec,
+            north_m=last.north_m + v[0] * dt_s,
+            east_m=last.east_m + v[1] * dt_s,
+            down_m=last.down_m + v[2] * dt_s,
+            covariance=tuple(cov),
+            quality=quality_of(tuple(cov), self.reference_m),
+            reset_counter=last.reset_counter,
+            source=last.source,
+            step_sigma_m=last.step_sigma_m,
+        )

@@ -286,14 +286,17 @@ def latencies(run: LoopRun) -> dict[str, np.ndarray]:
     fix_to_truth = [
         t - sent_by_usec[g.source_time_ms] for t, g in run.truth if g.source_time_ms in sent_by_usec
     ]
-    odo_at = {m.time_usec: t for t, m in run.odometry}
+    # The epochs' own ODOMETRY (time_usec their window's end), not the poses sent between them.
+    epochs = {p.window_end_ns // 1000 for _t, p in run.positions}
+    odometry = [(t, m) for t, m in run.odometry if m.time_usec in epochs]
+    odo_at = {m.time_usec: t for t, m in odometry}
     est_to_odo = [
         odo_at[p.window_end_ns // 1000] - p.published_ns
         for _t, p in run.positions
         if p.window_end_ns // 1000 in odo_at
     ]
-    end_to_odo = [t - m.time_usec * 1000 for t, m in run.odometry]
-    ends = np.array(sorted(m.time_usec * 1000 for _t, m in run.odometry), dtype=np.int64)
+    end_to_odo = [t - m.time_usec * 1000 for t, m in odometry]
+    ends = np.array(sorted(m.time_usec * 1000 for _t, m in odometry), dtype=np.int64)
     arrivals = np.array([odo_at[e // 1000] for e in ends], dtype=np.int64)
     fix_to_odo = []
     for sent_ns, _f, _fields in run.fixes_sent:

@@ -24,7 +24,13 @@ from runtime.core.topics import POSITION_TOPIC, TRUTH_TOPIC, key
 from runtime.edge.transport import proto_publisher
 from runtime.mavlink.fixes import PRIMARY, SECONDARY, FixBoundary
 from runtime.mavlink.link import Link, mavlink
-from runtime.mavlink.odometry import MAV_FRAME_BODY_FRD, MAV_FRAME_LOCAL_NED, EstimateBoundary, Pose
+from runtime.mavlink.odometry import (
+    MAV_FRAME_BODY_FRD,
+    MAV_FRAME_LOCAL_NED,
+    EstimateBoundary,
+    Pose,
+    Propagator,
+)
 from runtime.mavlink.settings import ESTIMATOR_TYPES, MavlinkSettings
 
 log = logging.getLogger("runtime.mavlink")
@@ -84,6 +90,11 @@ class MavlinkService:
         self._last_source = ""
         self._last_reset = 0
         self._next_status_ns = 0
+        self.propagator = Propagator(reference_m=settings.quality_reference_m)
+        self._period_ns = int(1e9 / settings.rate_hz) if settings.rate_hz > 0 else 0
+        self._next_pose_ns = 0
+        self._epoch_arrival_ns = 0
+        self.propagated_sent = 0
         drone = settings.drone_id
         self._truth = proto_publisher(session, key(drone, TRUTH_TOPIC), GroundTruth)
         self._status = proto_publisher(session, key(drone, MAVLINK_STATUS_TOPIC), MavlinkStatus)
@@ -111,8 +122,11 @@ class MavlinkService:
 
     def _turn(self) -> None:
         fds = [*self.link.filenos(), self.inbound.wake_r]
+        timeout_s = 0.05
+        if self._period_ns and self._epoch_arrival_ns:
+            timeout_s = min(timeout_s, max(0.0, (self._next_pose_ns - time.time_ns()) / 1e9))
         try:
-            select.select(fds, [], [], 0.05)
+            select.select(fds, [], [], timeout_s)
         except InterruptedError:  # a signal: the loop looks at ``stop`` next
             return
         self.inbound.drain_wakeups()
@@ -123,7 +137,18 @@ class MavlinkService:
             pose = self.estimates.pose(payload, at_ns)
             if pose is not None:
                 self._to_autopilot(pose)
+                self.propagator.update(pose)
+                self._epoch_arrival_ns = time.time_ns()
+                self._next_pose_ns = self._epoch_arrival_ns + self._period_ns
         now_ns = time.time_ns()
+        if self._period_ns and self._epoch_arrival_ns and now_ns >= self._next_pose_ns:
+            self._next_pose_ns += self._period_ns
+            last = self.propagator.last
+            if last is not None and self.link.state == "connected":
+                between = self.propagator.at(last.time_usec + (now_ns - self._epoch_arrival_ns) // 1000)
+                if between is not None:
+                    self._send_pose(between)
+                    self.propagated_sent += 1
         active = (
             self._last_estimate_ns is not None and now_ns - self._last_estimate_ns < ACTIVE_WITHIN_S * 1e9
         )
@@ -157,6 +182,16 @@ class MavlinkService:
         if link.state != "connected":
             self.estimates.counters.dropped["no_link"] += 1
             return
+        self._send_pose(pose)
+        self.estimates.counters.sent += 1
+        self._last_estimate_ns = time.time_ns()
+        if pose.reset_counter != self._last_reset:
+            self._last_reset = pose.reset_counter
+            link.event(f"reset_counter {pose.reset_counter}: the position was re-anchored")
+        self._switch_source(pose.source)
+
+    def _send_pose(self, pose: Pose) -> None:
+        link = self.link
         if self.settings.output == "odometry":
             msg = link.mav.odometry_encode(
                 pose.time_usec,
@@ -197,12 +232,6 @@ class MavlinkService:
                 pose.reset_counter,
             )
         link.send(msg)
-        self.estimates.counters.sent += 1
-        self._last_estimate_ns = time.time_ns()
-        if pose.reset_counter != self._last_reset:
-            self._last_reset = pose.reset_counter
-            link.event(f"reset_counter {pose.reset_counter}: the position was re-anchored")
-        self._switch_source(pose.source)
 
     def _switch_source(self, source: str) -> None:
         """ArduPilot's EKF source set: 2 (external navigation) in dead reckoning, 1 (GNSS) on GNSS."""
@@ -235,6 +264,7 @@ class MavlinkService:
             foreign_messages=link.foreign,
             output="odometry" if self.settings.output == "odometry" else "vision_position_estimate",
             reset_counter=self._last_reset,
+            poses_between_sent=self.propagated_sent,
             detail=link.detail,
         )
         age = link.heartbeat_age_s()

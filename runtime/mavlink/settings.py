@@ -69,6 +69,9 @@ class MavlinkSettings:
     output: str = "odometry"
     estimator_type: str = "vio"
     heartbeat_period_s: float = 1.0
+    # Poses sent per second: each epoch's as it arrives, and between epochs the last one moved on by its
+    # velocity (odometry.Propagator), because the autopilots fuse no slower stream; 0: the epochs only.
+    rate_hz: float = 10.0
     # The autopilot silent this long: link lost (a stream link is reopened).
     link_timeout_s: float = 3.0
     # Reopening a link that failed: doubling from the first to the last.
@@ -119,6 +122,8 @@ class MavlinkSettings:
                 raise QuadnetError(f"{name} must be a positive number of seconds, got {value}")
         if not (math.isfinite(self.gps_rate_hz) and 0 <= self.gps_rate_hz <= 50):
             raise QuadnetError(f"--gps-rate-hz must be within 0..50 (0: leave it), got {self.gps_rate_hz}")
+        if not (math.isfinite(self.rate_hz) and 0 <= self.rate_hz <= 50):
+            raise QuadnetError(f"--rate-hz must be within 0..50 (0: one per epoch), got {self.rate_hz}")
         if not 50 <= self.baud <= 10_000_000:
             raise QuadnetError(f"--baud {self.baud} is no serial rate")
 

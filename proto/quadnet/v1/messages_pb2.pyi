@@ -249,7 +249,7 @@ class BridgeSensorStatus(_message.Message):
     def __init__(self, imu_id: _Optional[int] = ..., address: _Optional[str] = ..., state: _Optional[_Union[BridgeSensorStatus.State, str]] = ..., connected: _Optional[bool] = ..., rate_hz: _Optional[float] = ..., samples: _Optional[int] = ..., gaps: _Optional[int] = ..., battery_percent: _Optional[int] = ..., charging: _Optional[bool] = ..., low_battery: _Optional[bool] = ..., payload: _Optional[str] = ..., mtu: _Optional[int] = ..., synced: _Optional[bool] = ..., reconnects: _Optional[int] = ..., clock_breaks: _Optional[int] = ..., duplicates: _Optional[int] = ..., truncated: _Optional[int] = ..., firmware: _Optional[str] = ..., detail: _Optional[str] = ...) -> None: ...
 
 class MavlinkStatus(_message.Message):
-    __slots__ = ("drone_id", "timestamp_ns", "state", "connection", "autopilot_system_id", "autopilot_component_id", "autopilot", "heartbeat_age_s", "reconnects", "fixes_received", "fixes_published", "fixes_dropped", "estimates_received", "estimates_sent", "estimates_dropped", "bad_data", "foreign_messages", "home_latitude_deg", "home_longitude_deg", "home_altitude_msl_m", "output", "reset_counter", "detail")
+    __slots__ = ("drone_id", "timestamp_ns", "state", "connection", "autopilot_system_id", "autopilot_component_id", "autopilot", "heartbeat_age_s", "reconnects", "fixes_received", "fixes_published", "fixes_dropped", "estimates_received", "estimates_sent", "estimates_dropped", "bad_data", "foreign_messages", "home_latitude_deg", "home_longitude_deg", "home_altitude_msl_m", "output", "reset_counter", "detail", "poses_between_sent")
     class FixesDroppedEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -287,6 +287,7 @@ class MavlinkStatus(_message.Message):
     OUTPUT_FIELD_NUMBER: _ClassVar[int]
     RESET_COUNTER_FIELD_NUMBER: _ClassVar[int]
     DETAIL_FIELD_NUMBER: _ClassVar[int]
+    POSES_BETWEEN_SENT_FIELD_NUMBER: _ClassVar[int]
     drone_id: str
     timestamp_ns: int
     state: str
@@ -310,4 +311,5 @@ class MavlinkStatus(_message.Message):
     output: str
     reset_counter: int
     detail: str
-    def __init__(self, drone_id: _Optional[str] = ..., timestamp_ns: _Optional[int] = ..., state: _Optional[str] = ..., connection: _Optional[str] = ..., autopilot_system_id: _Optional[int] = ..., autopilot_component_id: _Optional[int] = ..., autopilot: _Optional[str] = ..., heartbeat_age_s: _Optional[float] = ..., reconnects: _Optional[int] = ..., fixes_received: _Optional[int] = ..., fixes_published: _Optional[int] = ..., fixes_dropped: _Optional[_Mapping[str, int]] = ..., estimates_received: _Optional[int] = ..., estimates_sent: _Optional[int] = ..., estimates_dropped: _Optional[_Mapping[str, int]] = ..., bad_data: _Optional[int] = ..., foreign_messages: _Optional[int] = ..., home_latitude_deg: _Optional[float] = ..., home_longitude_deg: _Optional[float] = ..., home_altitude_msl_m: _Optional[float] = ..., output: _Optional[str] = ..., reset_counter: _Optional[int] = ..., detail: _Optional[str] = ...) -> None: ...
+    poses_between_sent: int
+    def __init__(self, drone_id: _Optional[str] = ..., timestamp_ns: _Optional[int] = ..., state: _Optional[str] = ..., connection: _Optional[str] = ..., autopilot_system_id: _Optional[int] = ..., autopilot_component_id: _Optional[int] = ..., autopilot: _Optional[str] = ..., heartbeat_age_s: _Optional[float] = ..., reconnects: _Optional[int] = ..., fixes_received: _Optional[int] = ..., fixes_published: _Optional[int] = ..., fixes_dropped: _Optional[_Mapping[str, int]] = ..., estimates_received: _Optional[int] = ..., estimates_sent: _Optional[int] = ..., estimates_dropped: _Optional[_Mapping[str, int]] = ..., bad_data: _Optional[int] = ..., foreign_messages: _Optional[int] = ..., home_latitude_deg: _Optional[float] = ..., home_longitude_deg: _Optional[float] = ..., home_altitude_msl_m: _Optional[float] = ..., output: _Optional[str] = ..., reset_counter: _Optional[int] = ..., detail: _Optional[str] = ..., poses_between_sent: _Optional[int] = ...) -> None: ...
