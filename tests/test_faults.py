@@ -315,3 +315,57 @@ def test_bug11_an_aliased_imu_is_left_out_flagged(flight, models, clean) -> None
     diff = [a.delta_distance_m - b.delta_distance_m for a, b in zip(r.valid, clean.valid, strict=True)]
     rmse_with = float(np.sqrt(np.mean(np.square(diff))))
     assert rmse_with < 0.2  # the three good IMUs' distances, close to the four's
+
+
+# ------------------------------------------------------------------ the second campaign: recordings
+
+
+def recording_taps(path):
+    from runtime.edge.recorder import Recorder
+    from runtime.edge.taps import Taps
+
+    return Taps(Recorder(path, {"source": "test"}, {"mode": "rda"}), None, 1.0)
+
+
+def test_c2_bug1_a_recording_takes_clocks_that_cross_zero(tmp_path) -> None:
+    """Campaign 2, bug 1: imu/1 at sensor time 5 us then imu/2 at 2^32-1 (1 us before it, across the wrap),
+    and a fix at 2^32-1: the recorder's own clock put them before zero, which an MCAP time cannot hold
+    (before: `argument out of range`, the worker and the run dead). Now every message is recorded, its
+    own fields as they came, its publish time clamped at 0."""
+    from mcap.reader import make_reader
+
+    from runtime.flightlog import iter_messages as read
+
+    out = tmp_path / "zero.mcap"
+    taps = recording_taps(out)
+    sample = dict(drone_id=DRONE, acc={"z": 9.8}, gyr={})
+    taps.input("imu/1", ImuSample(imu_id=1, sensor_time_us=5, **sample))
+    taps.input("imu/2", ImuSample(imu_id=2, sensor_time_us=(1 << 32) - 1, **sample))
+    taps.input("truth", GroundTruth(timestamp_ns=1, sensor_time_us=(1 << 32) - 1))
+    taps.input("imu/2", ImuSample(imu_id=2, sensor_time_us=(1 << 32) - 2_000_000_000, **sample))
+    taps.close()
+    got = {m.topic: m for m in read(out)}
+    assert [m.topic for m in read(out)] == ["imu/1", "imu/2", "truth", "imu/2"]
+    assert got["truth"].message.sensor_time_us == (1 << 32) - 1
+    with out.open("rb") as f:
+        reader = make_reader(f)
+        publish_ns = [m.publish_time for _, c, m in reader.iter_messages() if not c.topic.startswith("fox")]
+    assert publish_ns == [5000, 0, 0, 0]
+
+
+def test_c2_bug1_a_flight_with_a_negative_truth_offset_is_recorded_whole(tmp_path) -> None:
+    """The issue's reproduction: `runtime --models models --replay path_16.mcap --record x.mcap --max
+    --quiet` (IMU-to-truth offset -0.2 s: the first fixes before the IMUs' clock zero) died after 4
+    messages; now the whole flight is recorded and summarised, as without --record."""
+    import runtime.cli
+    from runtime.flightlog import message_counts
+
+    log = need_flight(HORIZONTAL_04.parents[0] / "path_16.mcap")
+    assert float(read_flight_meta(log)["imu_to_truth_offset_s"]) < 0
+    out = tmp_path / "x.mcap"
+    args = ["--models", str(need_models()), "--replay", str(log), "--record", str(out), "--max", "--quiet"]
+    assert runtime.cli.main(args) == 0
+    counts = message_counts(out)
+    source = message_counts(log)
+    assert counts["truth"] == source["truth"] and counts["position"] == 32
+    assert all(counts[f"imu/{k}"] == source[f"imu/{k}"] for k in range(1, 5))

@@ -6,7 +6,9 @@ every published position finite."""
 from __future__ import annotations
 
 import math
+import tempfile
 from functools import cache
+from pathlib import Path
 
 import numpy as np
 from _runtime_support import need_models
@@ -14,10 +16,14 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuSample, Quaternion, Vector3
+from runtime.edge.codec import to_message
 from runtime.edge.diagnostics import DROP_REASONS
 from runtime.edge.inference import ModelSet, load_models
+from runtime.edge.recorder import Recorder
 from runtime.edge.runner import OfflinePipeline
 from runtime.edge.settings import DEFAULTS
+from runtime.edge.taps import Taps
+from runtime.flightlog import message_counts
 
 DRONE = "drone1"
 
@@ -95,8 +101,10 @@ messages = st.one_of(
 )
 
 
-def feed(stream: list[tuple[str, bytes]]) -> OfflinePipeline:
+def feed(stream: list[tuple[str, bytes]], taps: Taps | None = None) -> OfflinePipeline:
     pipe = OfflinePipeline(DEFAULTS.tracker, models())
+    if taps is not None:
+        pipe.decoder.on_input = taps.input
     for topic, payload in stream:
         if topic == "truth":
             pipe.decoder.truth_payload(payload)
@@ -131,3 +139,60 @@ def test_every_message_is_counted_once_and_nothing_escapes(base, noise, at, copi
     for e in pipe.estimates:
         assert math.isfinite(e.north_m) and math.isfinite(e.east_m) and math.isfinite(e.down_m), e
         assert e.epoch >= 0 and abs(e.delta_distance_m) <= DEFAULTS.tracker.limits.max_epoch_m
+
+
+plausible_fixes = st.builds(
+    GroundTruth,
+    timestamp_ns=st.integers(0, (1 << 63) - 1),
+    north_m=st.floats(-1000, 1000),
+    east_m=st.floats(-1000, 1000),
+    down_m=st.floats(-100, 100),
+    sensor_time_us=st.integers(0, (1 << 32) - 1),
+).map(lambda m: ("truth", m.SerializeToString()))
+
+
+def valid_sample(imu_id: int, sensor_time_us: int) -> tuple[str, bytes]:
+    msg = ImuSample(
+        drone_id=DRONE,
+        imu_id=imu_id,
+        timestamp_ns=7,
+        sensor_time_us=sensor_time_us,
+        acc=Vector3(z=9.8),
+        gyr=Vector3(x=1.0),
+    )
+    return (f"imu/{imu_id}", msg.SerializeToString())
+
+
+# Valid samples on any clock: a sensor far behind or ahead, across the wrap.
+stray_clocks = st.builds(valid_sample, st.integers(1, 4), st.integers(0, (1 << 32) - 1))
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    base=plausible,
+    extra=st.lists(st.one_of(plausible_fixes, stray_clocks), max_size=40),
+    at=st.lists(st.integers(0, 2800), max_size=40),
+    first=st.lists(st.one_of(plausible_fixes, stray_clocks), max_size=4),
+)
+def test_a_recording_takes_every_message_the_boundary_accepted(base, extra, at, first) -> None:
+    """Campaign 2, bug 1: valid messages on any clock (fixes at any sensor time, samples far behind or
+    ahead, across the 2^32 wrap, before the first one) never kill a recording: every input the tracker
+    used and every estimate is in the log, and it reads back (before: the recorder's own clock went
+    below zero, `argument out of range`, and the run died)."""
+    stream = list(first) + list(base)
+    for position, message in zip(at, extra, strict=False):
+        stream.insert(min(position, len(stream)), message)
+    stream += extra[len(at) :]
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "fuzz.mcap"
+        taps = Taps(Recorder(out, {"source": "fuzz"}, {}), None, 1.0)
+        pipe = feed(stream, taps)
+        for e in pipe.estimates:
+            if e.valid:
+                taps.estimate(to_message(e, 1))
+        taps.close()
+        counts = message_counts(out)
+    c = pipe.counters
+    assert sum(n for t, n in counts.items() if t.startswith("imu/")) == c.imu_samples
+    assert counts.get("truth", 0) == c.truth_samples
+    assert counts.get("position", 0) == sum(e.valid for e in pipe.estimates)

@@ -57,6 +57,9 @@ class Decoder:
         self._imu = ImuSample()
         self._truth = GroundTruth()
         self._parsed_bytes = 0
+        # With on_input: copies of the samples the tracker holds for a clock jump's confirmation, per IMU
+        # (at most clock_confirm_samples + 1 each), handed on if the jump is confirmed.
+        self._held: dict[int, list[ImuSample]] = {}
 
     def _parse(self, msg: Message, payload: bytes) -> bool:
         n = len(payload)
@@ -98,12 +101,37 @@ class Decoder:
         if stamp_ns > _MAX_TIMESTAMP_NS:
             self.counters.out_of_range += 1
             return
-        if (
-            self.imu_message(topic_imu_id, msg, stamp_ns)
-            and self.on_input is not None
-            and topic_imu_id is not None
-        ):
-            self.on_input(imu_topic(topic_imu_id), msg)
+        used = self.imu_message(topic_imu_id, msg, stamp_ns)
+        if self.on_input is not None and topic_imu_id is not None:
+            if used and not self._held:
+                self.on_input(imu_topic(topic_imu_id), msg)
+            else:
+                self._hand_on(topic_imu_id, msg, used)
+
+    def _hand_on(self, imu_id: int, msg: ImuSample, used: bool) -> None:
+        """``on_input`` around a clock jump: a held sample is kept (a copy); a confirmed jump hands on the
+        held samples the tracker used, then this one; a stray's held samples are forgotten."""
+        topic = imu_topic(imu_id)
+        tracker = self.tracker
+        if not used:
+            held = tracker.held_of(imu_id)
+            if held:  # this sample is held (the first of a new hold forgets an older one's)
+                copies = self._held.setdefault(imu_id, []) if held > 1 else []
+                copy = ImuSample()
+                copy.CopyFrom(msg)
+                copies.append(copy)
+                self._held[imu_id] = copies[-held:]
+            return
+        copies = self._held.pop(imu_id, [])
+        confirmed, tracker.confirmed_raw_us = tracker.confirmed_raw_us, None
+        if confirmed is None:  # the IMU's next sample (a stray's held ones dropped)
+            self.on_input(topic, msg)
+            return
+        # The held ones, this one the last, less any the confirmation found out of order.
+        used_raw = set(confirmed)
+        for copy in [*copies, msg]:
+            if copy.sensor_time_us in used_raw:
+                self.on_input(topic, copy)
 
     def imu_message(self, topic_imu_id: int | None, msg: ImuSample, stamp_ns: int | None = None) -> bool:
         """One sample; True when the tracker used it. The live hot path (one call per sample of every

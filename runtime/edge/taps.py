@@ -21,6 +21,7 @@ from runtime.core.timebase import nearest_branch_us
 from runtime.core.topics import POSITION_TOPIC, STATUS_TOPIC, TRUTH_TOPIC, imu_topic
 from runtime.edge.live_view import LiveView
 from runtime.edge.recorder import Recorder
+from runtime.flightlog.writer import MAX_TIME_NS
 
 if TYPE_CHECKING:
     from runtime.flightlog.foxglove import FoxgloveTopics
@@ -30,7 +31,12 @@ class OwnClock:
     """A message's own time in ns (the MCAP publish time): an IMU sample's sensor clock (``sensor_time_us``
     unwrapped); a truth fix's ``sensor_time_us`` (the IMUs' clock, which a replay stamps) or else its
     ``timestamp_ns``; an estimate's window end on the sensor clock (the first sample's clock, where the
-    tracker's time base starts, plus ``epoch_start_s`` and the window); a status' ``published_ns``."""
+    tracker's time base starts, plus ``epoch_start_s`` and the window); a status' ``published_ns``.
+
+    Always within an MCAP time's range (uint64 ns): a sensor time unwrapped before the clock's zero (a fix
+    whose IMU-to-truth offset is negative, an IMU lagging the first sample, a reading just under 2^32
+    beside one just over 0) is clamped to 0, so that the writer never fails on a value the boundary
+    accepted. The message itself keeps its own fields (``sensor_time_us``) as they arrived."""
 
     def __init__(self, window_s: float) -> None:
         self.window_us = round(window_s * 1e6)
@@ -45,6 +51,9 @@ class OwnClock:
         return us
 
     def own_time_ns(self, topic: str, message: Message, log_time_ns: int) -> int:
+        return min(max(self._own_ns(topic, message, log_time_ns), 0), MAX_TIME_NS)
+
+    def _own_ns(self, topic: str, message: Message, log_time_ns: int) -> int:
         if topic == POSITION_TOPIC:
             if self._origin_us is None:
                 return log_time_ns

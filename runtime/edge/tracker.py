@@ -117,12 +117,21 @@ class Tracker:
         # Fixes before the first IMU sample: (north, east, down, sensor_time_us or None).
         self._pending_truth: list[tuple[float, float, float, int | None]] = []
         self._head: tuple[EpochHead, dict[int, WindowPrefix], Verdict] | None = None
+        # The counter readings of the samples a confirmed clock jump let in with the last add_imu (a
+        # recording's decoder writes the held messages then; runtime.edge.codec); None: no confirmation
+        # since its reader last reset it.
+        self.confirmed_raw_us: list[int] | None = None
         self._advance(0)
 
     @property
     def held_samples(self) -> int:
         """Samples held for a clock jump's confirmation (neither used nor dropped yet)."""
         return self._clocks.held
+
+    def held_of(self, imu_id: int) -> int:
+        """The IMU's samples held for a clock jump's confirmation."""
+        imu = self._imus.get(imu_id)
+        return len(imu.clock.held) if imu is not None and imu.clock is not None else 0
 
     @property
     def next_epoch(self) -> int:
@@ -173,7 +182,9 @@ class Tracker:
             self._use(imu, t_us, stamp_ns, values)
             return True
         if t_us == CONFIRMED:  # a held clock jump: its samples, this one the last
-            for _raw, t, stamp, vals in self._clocks.take_confirmed():
+            confirmed = self._clocks.take_confirmed()
+            self.confirmed_raw_us = [raw for raw, _t, _stamp, _vals in confirmed]
+            for _raw, t, stamp, vals in confirmed:
                 self._use(imu, t, stamp, vals)
             return True
         return False

@@ -19,6 +19,8 @@ CHUNK_SIZE_BYTES = 4 * 1024 * 1024
 
 # A recording's chunk is closed and flushed this often (run time): what a process killed outright loses.
 RECORDING_FLUSH_EVERY_NS = 1_000_000_000
+# An MCAP log or publish time is a uint64 (ns).
+MAX_TIME_NS = (1 << 64) - 1
 
 
 class FlightLogWriter:
@@ -112,6 +114,12 @@ class FlightLogWriter:
     def _append(
         self, channel_id: int, topic: str, log_time_ns: int, publish_time_ns: int | None, data: bytes
     ) -> None:
+        publish_ns = log_time_ns if publish_time_ns is None else publish_time_ns
+        if not (0 <= log_time_ns <= MAX_TIME_NS and 0 <= publish_ns <= MAX_TIME_NS):
+            raise QuadnetError(
+                f"{self.path}: log time {log_time_ns} / publish time {publish_ns} ns on {topic!r} is outside "
+                "an MCAP time's range (0..2^64-1 ns)"
+            )
         if log_time_ns < self._last_time_ns:
             raise QuadnetError(
                 f"{self.path}: log time {log_time_ns} ns on {topic!r} is before the previous message's "
@@ -120,7 +128,7 @@ class FlightLogWriter:
         self._writer.add_message(
             channel_id=channel_id,
             log_time=log_time_ns,
-            publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
+            publish_time=publish_ns,
             sequence=self._sequence[topic] & 0xFFFFFFFF,
             data=data,
         )
