@@ -239,7 +239,22 @@ def test_the_runtime_never_imports_the_bridge_libraries_and_a_missing_extra_is_o
 
 
 def test_bad_arguments_are_one_clear_line(tmp_path: Path) -> None:
+    """Campaign 2, bugs 7 and 8 among them: `--record DIR` ran the whole flight, then a traceback
+    (IsADirectoryError); an unknown fault key in the --emulate spec was a 36-line TypeError traceback."""
+    bad_fault = tmp_path / "bad"
+    bad_fault.mkdir()
+    spec = write_spec(tmp_path)
+    faulty = json.loads(spec.read_text())
+    faulty["sensors"][0]["faults"] = {"drop_evry": 3}
+    (bad_fault / "spec.json").write_text(json.dumps(faulty))
+    faulty["sensors"][0]["faults"] = {"drop_every": "often"}
+    (bad_fault / "type.json").write_text(json.dumps(faulty))
+    (tmp_path / "left.mcap.partial").write_bytes(b"a killed run's recording")
     cases = {
+        ("--emulate", str(spec), *SENSOR_ARGS, "--record", str(tmp_path)): "is a directory",
+        ("--emulate", str(spec), *SENSOR_ARGS, "--record", str(tmp_path / "left.mcap")): "runtime recover",
+        ("--emulate", str(bad_fault / "spec.json"), *SENSOR_ARGS): "unknown key(s) 'drop_evry'",
+        ("--emulate", str(bad_fault / "type.json"), *SENSOR_ARGS): "drop_every must be a non-negative int",
         ("--sensor", "1=not-a-mac"): "is not a Bluetooth MAC address",
         ("--sensor", f"1={MACS[0]}", "--sensor", f"1={MACS[1]}"): "must be distinct",
         ("--emulate", str(tmp_path / "none.json"), "--sensor", f"1={MACS[0]}"): "no such file",
@@ -255,6 +270,7 @@ def test_bad_arguments_are_one_clear_line(tmp_path: Path) -> None:
         )
         lines = p.stderr.strip().splitlines()
         assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], (args, p.stderr)
+    assert (tmp_path / "left.mcap.partial").read_bytes() == b"a killed run's recording"
 
 
 @pytest.mark.skipif(

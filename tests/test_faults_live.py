@@ -195,6 +195,22 @@ def test_bad_user_input_is_one_line_and_overwrites_nothing(tmp_path: Path) -> No
     assert not list(tmp_path.glob("*.partial"))
 
 
+def test_c2_bug2_an_unfinished_recording_is_never_overwritten(tmp_path: Path) -> None:
+    """Campaign 2, bug 2: `--record NAME` truncated an existing NAME.partial at start (a crashed flight's
+    recording destroyed by restarting the same command), and `--replay run.mcap.partial --record run.mcap`
+    deleted its own input. Now both are one error line that says how to recover it, the file untouched."""
+    models = str(need_models())
+    log = need_flight(HORIZONTAL_04)
+    left = tmp_path / "run.mcap.partial"
+    left.write_bytes(log.read_bytes()[:50_000])  # what a killed recording leaves: chunks, no footer
+    before = left.read_bytes()
+    again = ["--models", models, "--replay", str(log), "--max", "--record", str(tmp_path / "run.mcap")]
+    one_error_line(Proc(again), f"runtime recover {left}")
+    own_input = ["--models", models, "--replay", str(left), "--max", "--record", str(tmp_path / "run.mcap")]
+    one_error_line(Proc(own_input), "overwrite the log being replayed")
+    assert left.read_bytes() == before and not (tmp_path / "run.mcap").exists()
+
+
 def test_a_replay_without_truth_and_with_a_zenoh_config_file_still_summarises(tmp_path: Path) -> None:
     """Bugs 14 and 15: with `--zenoh-config {}` the session keeps loopback and no scouting, the replay runs;
     a log without truth ends in a summary that says so."""

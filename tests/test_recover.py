@@ -110,7 +110,7 @@ def test_a_recording_cut_mid_chunk_keeps_the_chunks_before(
     [
         (b"", "is empty"),
         (b"this is not a flight log at all, just bytes" * 10, "is not an MCAP flight log"),
-        (b"\x89MCAP0\r\n\x01\x20\x00\x00", "holds no complete chunk"),
+        (b"\x89MCAP0\r\n\x01\x20\x00\x00", "holds no recoverable message"),
     ],
 )
 def test_what_is_not_a_log_is_one_error_line(content: bytes, why: str, tmp_path: Path) -> None:
@@ -121,3 +121,75 @@ def test_what_is_not_a_log_is_one_error_line(content: bytes, why: str, tmp_path:
     lines = [line for line in rec.stderr if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("runtime: error: ") and why in lines[0], lines
     assert not (tmp_path / "bad.mcap").exists()
+
+
+def crafted_partial(tmp_path: Path, tail: bytes) -> tuple[Path, int]:
+    """A real unfinished recording (two chunks of IMU samples, as a killed run leaves), then ``tail``;
+    returns (its path, the samples in it)."""
+    from mcap.data_stream import RecordBuilder  # noqa: F401  (the crafted records below)
+
+    from proto.quadnet.v1.messages_pb2 import ImuSample, Vector3
+    from runtime.flightlog import FlightLogWriter
+
+    writer = FlightLogWriter(tmp_path / "src.mcap", flush_every_ns=1)
+    for j in range(3):
+        writer.write("imu/1", j, ImuSample(imu_id=1, sensor_time_us=j, acc=Vector3(z=9.8), gyr=Vector3()))
+    writer._file.flush()
+    data = writer.partial_path.read_bytes()
+    writer.abandon()
+    path = tmp_path / "crafted.mcap.partial"
+    path.write_bytes(data + tail)
+    return path, 2  # the third sample's chunk is still open
+
+
+def chunk_bytes(records: bytes, compress: bool) -> bytes:
+    import zstandard
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Chunk
+
+    data = zstandard.ZstdCompressor(write_content_size=False).compress(records) if compress else records
+    b = RecordBuilder()
+    Chunk(
+        message_start_time=0,
+        message_end_time=0,
+        uncompressed_size=len(records),
+        uncompressed_crc=0,
+        compression="zstd" if compress else "",
+        data=data,
+    ).write(b)
+    return b.end()
+
+
+def message_records(n: int, channel_id: int) -> bytes:
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Message
+
+    b = RecordBuilder()
+    for _ in range(n):
+        Message(channel_id=channel_id, sequence=0, log_time=10, publish_time=0, data=b"x").write(b)
+    return b.end()
+
+
+def test_c2_bug9_a_message_of_an_undeclared_channel_is_skipped_not_a_traceback(tmp_path: Path) -> None:
+    """Campaign 2, bug 9: a crafted partial whose chunk names a channel never declared (before: a KeyError
+    traceback): the declared messages are recovered, the others counted and said."""
+    path, good = crafted_partial(tmp_path, chunk_bytes(message_records(5, channel_id=77), compress=False))
+    rec = Proc(["recover", str(path)])
+    assert rec.wait(60) == 0, rec.output()
+    out = "\n".join(rec.output())
+    assert f"recovered {good} messages (imu/1 {good})" in out, out
+    assert "skipped: 5 messages (5 of an undeclared channel)" in out and "Traceback" not in out
+    assert sum(len(v.acc) for v in read_flight(tmp_path / "crafted.mcap").imus.values()) == good
+
+
+def test_c2_bug9_a_chunk_that_claims_gigabytes_is_refused_before_it_is_decompressed(tmp_path: Path) -> None:
+    """A few KB of zstd that expand to a million message records (before: a 34 KB crafted partial took
+    `runtime recover` to 2.16 GB): the chunk is refused by its claim, what came before is recovered."""
+    bomb = chunk_bytes(message_records(1_000_000, channel_id=1), compress=True)
+    assert len(bomb) < 100_000
+    path, good = crafted_partial(tmp_path, bomb)
+    found = salvage(path)
+    assert len(found.messages) == good and "claims" in found.stopped_by, found.stopped_by
+    rec = Proc(["recover", str(path)])
+    assert rec.wait(60) == 0, rec.output()
+    assert any("lost: the " in line and "claims" in line for line in rec.stdout), rec.output()

@@ -137,8 +137,8 @@ def settings_of(args: argparse.Namespace) -> BridgeSettings:
 def run(args: argparse.Namespace) -> int:
     _need_bleak()
     settings = settings_of(args)
-    if args.emulate is not None and not args.emulate.is_file():
-        raise QuadnetError(f"--emulate {args.emulate}: no such file")
+    if args.emulate is not None:
+        _check_emulation(args.emulate)
     if args.scan:
         return asyncio.run(_scan(args.seconds, args.emulate))
     if not settings.sensors:
@@ -146,12 +146,25 @@ def run(args: argparse.Namespace) -> int:
             "give the sensors: --sensor 1=MAC ... --sensor 4=MAC (runtime bridge --scan lists them)"
         )
     from runtime.edge.transport import open_session, plan_session
+    from runtime.flightlog import check_recording_path
 
+    if settings.record is not None:  # before any sensor is touched, not at the end of the flight
+        check_recording_path(settings.record)
     plan = plan_session(settings.zenoh)
     with open_session(plan) as session:
         if plan.listen:
             print(f"bridge: listening on {', '.join(plan.listen)}", file=sys.stderr, flush=True)
         return asyncio.run(_serve(settings, session, args.emulate))
+
+
+def _check_emulation(path: Path) -> None:
+    if not path.is_file():
+        raise QuadnetError(f"--emulate {path}: no such file")
+    try:
+        from runtime.bridge.emulation.world import check_spec, load_spec
+    except ImportError as exc:
+        raise QuadnetError(f"--emulate needs bumble, the dev extra ({exc.name} is not installed)") from exc
+    check_spec(load_spec(path))
 
 
 def _log(text: str) -> None:

@@ -43,7 +43,7 @@ class BridgeRecorder:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        self._writer = FlightLogWriter(self.path, flush_every_ns=RECORDING_FLUSH_EVERY_NS)
+        self._writer = FlightLogWriter(self.path, flush_every_ns=RECORDING_FLUSH_EVERY_NS, exclusive=True)
         self._last_ns = 0
         self.closed = False
         self.session = time.strftime("%Y%m%d_%H%M%S")

@@ -29,7 +29,7 @@ class Recorder:
         self, path: str | Path, flight_meta: Mapping[str, object], run_meta: Mapping[str, object]
     ) -> None:
         self.path = Path(path)
-        self._writer = FlightLogWriter(self.path, flush_every_ns=RECORDING_FLUSH_EVERY_NS)
+        self._writer = FlightLogWriter(self.path, flush_every_ns=RECORDING_FLUSH_EVERY_NS, exclusive=True)
         self._writer.add_metadata(FLIGHT_METADATA, encode_metadata(dict(flight_meta)))
         self._writer.add_metadata(RUN_METADATA, encode_metadata(dict(run_meta)))
 

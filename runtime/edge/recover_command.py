@@ -44,6 +44,9 @@ def run(args: argparse.Namespace) -> int:
         f"recovered {len(found.messages)} messages ({topics}) in {found.chunks} chunks, {span_s:.2f} s of "
         f"log time, metadata {', '.join(m.name for m in found.metadata) or 'none'} -> {out}"
     )
+    if found.skipped:
+        skipped = ", ".join(f"{n} of {why}" for why, n in found.skipped.items())
+        print(f"skipped: {sum(found.skipped.values())} messages ({skipped}): not recoverable")
     if found.complete:
         print("lost: nothing (the file was complete, with its summary and footer)")
     else:

@@ -19,7 +19,6 @@ import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, replace
-from pathlib import Path
 from typing import TextIO
 
 from runtime.core.errors import QuadnetError
@@ -40,7 +39,7 @@ from runtime.edge.settings import DEFAULTS, RunSettings, TrackerSettings, ZenohS
 from runtime.edge.taps import Taps, contract_topics, viewer_topics
 from runtime.edge.transport import LOOPBACK, Inbound, SessionPlan, connected_to, open_session, plan_session
 from runtime.edge.worker import FLUSH, STOP, TICK, Worker
-from runtime.flightlog import read_flight, read_flight_meta
+from runtime.flightlog import check_recording_path, read_flight, read_flight_meta
 
 TICK_PERIOD_S = 0.5
 # A drone pattern's wake-up key takes this for its '*' (``select_drones``).
@@ -93,19 +92,6 @@ def _replay_peer(plan: SessionPlan) -> ZenohSettings:
     return ZenohSettings(mode="peer", connect=targets, listen_when_alone=False)
 
 
-def check_record_path(record: Path, replay: Path | None) -> None:
-    """Before anything runs: a recording goes to a new or replaceable file, never onto its own input."""
-    if record.is_dir():
-        raise QuadnetError(f"--record {record} is a directory; give a file name, e.g. {record / 'run.mcap'}")
-    if replay is not None and record.exists() and replay.exists() and record.samefile(replay):
-        raise QuadnetError(
-            f"--record {record} would overwrite the log being replayed; record to another file"
-        )
-    parent = record.resolve().parent
-    if parent.exists() and not parent.is_dir():
-        raise QuadnetError(f"--record {record}: {parent} is not a directory")
-
-
 def _tracker_settings(run: RunSettings, meta: dict, fleet_mode: bool) -> TrackerSettings:
     # With '*' every drone's tracker gets these settings with its own id (set when it first shows up).
     base_id = DEFAULTS.tracker.drone_id if fleet_mode else run.drone_id
@@ -125,7 +111,7 @@ def run_service(run: RunSettings, out: TextIO = sys.stdout, err: TextIO = sys.st
             "--replay, --record and --foxglove serve one drone: give --drone ID, not '*' or a pattern"
         )
     if run.record is not None:
-        check_record_path(run.record, run.replay)
+        check_recording_path(run.record, source=run.replay)
     meta = read_flight_meta(run.replay) if run.replay else {}
     trajectory = run.trajectory or (trajectory_of(meta) if run.replay else None)
     # Models first: a bad models directory fails before any Zenoh session or subscription exists.

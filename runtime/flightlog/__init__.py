@@ -19,13 +19,14 @@ from runtime.flightlog.reader import (
     read_flight_meta,
     topic_summary,
 )
-from runtime.flightlog.writer import RECORDING_FLUSH_EVERY_NS, FlightLogWriter
+from runtime.flightlog.writer import RECORDING_FLUSH_EVERY_NS, FlightLogWriter, check_recording_path
 
 __all__ = [
     "FLIGHT_METADATA",
     "RECORDING_FLUSH_EVERY_NS",
     "FlightLogWriter",
     "LogMessage",
+    "check_recording_path",
     "decode_metadata",
     "encode_metadata",
     "iter_messages",

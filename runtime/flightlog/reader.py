@@ -33,6 +33,23 @@ from runtime.flightlog.metadata import FLIGHT_METADATA, decode_metadata
 READ_ERRORS = (McapError, ValueError, struct.error, zstandard.ZstdError, DecodeError, KeyError, EOFError)
 
 
+# No chunk this project writes comes near these (4 MiB chunks, compressed about 1.85x): a chunk that
+# claims more is a crafted or damaged one, refused before it is decompressed (a few KB of zstd can claim,
+# and expand to, gigabytes).
+MAX_CHUNK_BYTES = 64 << 20
+MAX_CHUNK_RATIO = 50
+
+
+def check_chunk(chunk: Chunk) -> None:
+    """Raise (``McapError``, a read error) for a chunk whose claimed size no flight log has."""
+    size, packed = chunk.uncompressed_size, len(chunk.data)
+    if size > MAX_CHUNK_BYTES or (chunk.compression and size > MAX_CHUNK_RATIO * packed + (1 << 20)):
+        raise McapError(
+            f"a chunk claims {size} bytes uncompressed from {packed} ({chunk.compression or 'none'}): past "
+            f"{MAX_CHUNK_BYTES >> 20} MiB or {MAX_CHUNK_RATIO}x, not a flight log's chunk"
+        )
+
+
 class LogMessage(NamedTuple):
     topic: str
     log_time_ns: int
@@ -191,6 +208,7 @@ def _chunk_records(
     The mcap library builds a Python object and several small reads per message record, which is most of
     the time of loading a flight; the fixed 22-byte message header is cheaper to unpack in one go.
     """
+    check_chunk(chunk)
     stream, size = get_chunk_data_stream(chunk, validate_crc=True)
     buf = stream.read(size)
     out: list[Schema | Channel] = []

@@ -21,11 +21,10 @@ from mcap.stream_reader import MAGIC_SIZE, StreamReader, breakup_chunk
 
 from runtime.core.errors import QuadnetError
 from runtime.flightlog.metadata import encode_metadata
-from runtime.flightlog.reader import READ_ERRORS, read_bytes
-from runtime.flightlog.writer import FlightLogWriter
+from runtime.flightlog.reader import READ_ERRORS, check_chunk, read_bytes
+from runtime.flightlog.writer import PARTIAL_SUFFIX, FlightLogWriter
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-PARTIAL_SUFFIX = ".partial"
 RECOVERY_METADATA = "recovery"
 
 
@@ -43,6 +42,9 @@ class Salvage:
     channels: dict[int, Channel] = field(default_factory=dict)
     messages: list[Message] = field(default_factory=list)
     metadata: list[Metadata] = field(default_factory=list)
+    # Messages left out, by why: a channel never declared, or one that is not protobuf with a schema (a
+    # crafted or damaged file; what the project writes declares both before its messages).
+    skipped: dict[str, int] = field(default_factory=dict)
 
     @property
     def by_topic(self) -> dict[str, int]:
@@ -70,6 +72,7 @@ def salvage(path: str | os.PathLike[str]) -> Salvage:
     try:
         for record in StreamReader(stream, emit_chunks=True, validate_crcs=True).records:
             if isinstance(record, Chunk):
+                check_chunk(record)
                 _add_records(found, breakup_chunk(record, validate_crc=True))
                 found.chunks += 1
             elif isinstance(record, Schema | Channel):
@@ -85,7 +88,8 @@ def salvage(path: str | os.PathLike[str]) -> Salvage:
     except (*READ_ERRORS, McapError) as exc:
         if found.good_bytes < len(data):
             found.stopped_by = f"a cut-off or damaged record: {type(exc).__name__}: {exc}".rstrip(": ")
-    found.complete = not found.stopped_by and _has_footer(data)
+    _keep_usable(found)
+    found.complete = not found.stopped_by and not found.skipped and _has_footer(data)
     if not found.complete and not found.stopped_by:
         found.stopped_by = (
             "a record cut off by the end of the file"
@@ -105,6 +109,23 @@ def _add_records(found: Salvage, records: list) -> None:
             found.schemas[item.id] = item
 
 
+def _keep_usable(found: Salvage) -> None:
+    """Only the messages whose channel is declared, protobuf, with its schema: the others are counted."""
+    usable: dict[int, bool] = {}
+    for channel_id, channel in found.channels.items():
+        schema = found.schemas.get(channel.schema_id)
+        usable[channel_id] = channel.message_encoding == "protobuf" and schema is not None
+    kept = []
+    for message in found.messages:
+        ok = usable.get(message.channel_id)
+        if ok:
+            kept.append(message)
+        else:
+            why = "an undeclared channel" if ok is None else "a channel without a protobuf schema"
+            found.skipped[why] = found.skipped.get(why, 0) + 1
+    found.messages = kept
+
+
 def _has_footer(data: bytes) -> bool:
     return len(data) >= 2 * MAGIC_SIZE and data[-MAGIC_SIZE:] == MCAP_MAGIC
 
@@ -119,8 +140,10 @@ def default_output(path: Path) -> Path:
 def write_salvage(found: Salvage, out: Path) -> None:
     """The salvaged records as a complete log at ``out`` (written beside it first, as every log)."""
     if not found.messages:
+        skipped = "".join(f", {n} message(s) of {why}" for why, n in found.skipped.items())
         raise QuadnetError(
-            f"{found.path} holds no complete chunk ({found.size_bytes} bytes): nothing to recover"
+            f"{found.path} holds no recoverable message ({found.size_bytes} bytes, {found.chunks} complete "
+            f"chunk(s){skipped}): nothing to recover"
         )
     if out.resolve() == found.path.resolve():
         raise QuadnetError(f"the recovered log must not overwrite {found.path}; give -o OUT.mcap")
@@ -133,9 +156,7 @@ def write_salvage(found: Salvage, out: Path) -> None:
         writer.add_metadata(RECOVERY_METADATA, encode_metadata(recovery_meta(found)))
         for message in found.messages:
             channel = found.channels[message.channel_id]
-            schema = found.schemas.get(channel.schema_id)
-            if schema is None or channel.message_encoding != "protobuf":
-                raise QuadnetError(f"{found.path}: topic {channel.topic!r} is not protobuf with a schema")
+            schema = found.schemas[channel.schema_id]
             writer.write_encoded(
                 channel.topic, schema.name, schema.data, message.log_time, message.data, message.publish_time
             )
@@ -157,4 +178,5 @@ def recovery_meta(found: Salvage) -> dict[str, object]:
         "last_log_time_ns": last,
         "lost_bytes": found.lost_bytes,
         "stopped_by": found.stopped_by,
+        "skipped": dict(found.skipped),
     }

@@ -23,6 +23,38 @@ RECORDING_FLUSH_EVERY_NS = 1_000_000_000
 MAX_TIME_NS = (1 << 64) - 1
 
 
+PARTIAL_SUFFIX = ".partial"
+
+
+def check_recording_path(record: Path, option: str = "--record", source: Path | None = None) -> None:
+    """Before anything runs: a recording goes to a new or replaceable file, never onto its own input
+    (``source``, the log being replayed, or its ``.partial``) and never over an unfinished recording
+    (``FILE.partial``: what a killed run left, which ``runtime recover`` makes a log)."""
+    record = Path(record)
+    if record.is_dir():
+        raise QuadnetError(f"{option} {record} is a directory; give a file name, e.g. {record / 'run.mcap'}")
+    parent = record.resolve().parent
+    if parent.exists() and not parent.is_dir():
+        raise QuadnetError(f"{option} {record}: {parent} is not a directory")
+    partial = record.with_name(record.name + PARTIAL_SUFFIX)
+    if source is not None and source.exists():
+        for out in (record, partial):
+            if out.exists() and out.samefile(source):
+                raise QuadnetError(
+                    f"{option} {record} would overwrite the log being replayed ({source}); record to another "
+                    "file"
+                )
+    if partial.exists():
+        raise QuadnetError(unfinished_text(partial, option))
+
+
+def unfinished_text(partial: Path, option: str = "--record") -> str:
+    return (
+        f"{option}: {partial} exists, a recording that did not finish (a killed run); nothing was "
+        f"overwritten: `runtime recover {partial}` makes it a complete log, or move it away"
+    )
+
+
 class FlightLogWriter:
     """Writes one MCAP log: zstd chunks, chunk and data-section CRCs, one schema per message type, and
     every index (chunk, message, metadata, attachment).
@@ -40,13 +72,18 @@ class FlightLogWriter:
         path: str | os.PathLike[str],
         chunk_size_bytes: int = CHUNK_SIZE_BYTES,
         flush_every_ns: int | None = None,
-        partial_suffix: str = ".partial",
+        partial_suffix: str = PARTIAL_SUFFIX,
+        exclusive: bool = False,
     ) -> None:
+        """``exclusive`` (a recording): an existing ``NAME.partial``, what an earlier run killed outright
+        left, is never truncated: the writer refuses to start instead."""
         self.path = Path(path)
         self.partial_path = self.path.with_name(self.path.name + partial_suffix)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.partial_path, "wb")  # closed in close()
+            self._file = open(self.partial_path, "xb" if exclusive else "wb")  # closed in close()
+        except FileExistsError as exc:
+            raise QuadnetError(unfinished_text(self.partial_path)) from exc
         except OSError as exc:
             raise QuadnetError(f"cannot write flight log {self.path}: {exc.strerror}") from exc
         self._writer = Writer(
@@ -151,7 +188,13 @@ class FlightLogWriter:
     def close(self) -> None:
         """Finish the file and move it to its final path."""
         self._finish()
-        os.replace(self.partial_path, self.path)
+        try:
+            os.replace(self.partial_path, self.path)
+        except OSError as exc:
+            raise QuadnetError(
+                f"cannot move the finished log {self.partial_path} to {self.path} ({exc.strerror}); it is "
+                f"complete where it is: rename it yourself"
+            ) from exc
 
     def abandon(self) -> None:
         """Close and delete the unfinished file (a copy that failed half way)."""

@@ -26,7 +26,7 @@ import sys
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -229,7 +229,72 @@ def load_spec(path: str | Path) -> dict[str, Any]:
     return spec
 
 
+_SPEC_KEYS = {
+    "speed",
+    "log",
+    "every",
+    "seconds",
+    "synced",
+    "sensors",
+    "report",
+    "lead_s",
+    "stop_when_finished",
+}
+_SENSOR_KEYS = {"mac", "imu", "faults", "start_us", "drift_ppm"}
+_FAULT_KEYS = {f.name for f in fields(Faults)} - {"rng"}
+
+
+def _known(where: str, given: object, known: set[str]) -> dict[str, Any]:
+    if not isinstance(given, dict):
+        raise QuadnetError(f"--emulate: {where} must be an object, got {type(given).__name__}")
+    unknown = sorted(set(given) - known)
+    if unknown:
+        raise QuadnetError(
+            f"--emulate: unknown key(s) {', '.join(map(repr, unknown))} in {where}; known: "
+            f"{', '.join(sorted(known))}"
+        )
+    return given
+
+
+def _fault_values(i: int, given: dict[str, Any]) -> dict[str, Any]:
+    """Each fault's value as its field's type (a number where a number is meant)."""
+    defaults = Faults()
+    out = {}
+    for name, value in given.items():
+        kind = type(getattr(defaults, name))
+        kind = int if kind is type(None) else kind  # mtu_cap: None or an ATT MTU
+        if kind is bool:
+            ok = isinstance(value, bool)
+        else:
+            ok = isinstance(value, int | float) and not isinstance(value, bool)
+            ok = ok and (kind is float or float(value).is_integer()) and value >= 0
+        if not ok:
+            raise QuadnetError(
+                f"--emulate: sensors[{i}].faults.{name} must be a {'true/false' if kind is bool else ''}"
+                f"{'non-negative ' + kind.__name__ if kind is not bool else ''}, got {value!r}"
+            )
+        out[name] = kind(value)
+    return out
+
+
+def check_spec(spec: dict[str, Any]) -> None:
+    """Every key of a SPEC.json known and every fault of the right type (before anything runs)."""
+    _known("the spec", spec, _SPEC_KEYS)
+    for i, s in enumerate(spec["sensors"]):
+        _known(f"sensors[{i}]", s, _SENSOR_KEYS)
+        _fault_values(i, _known(f"sensors[{i}].faults", s.get("faults") or {}, _FAULT_KEYS))
+
+
 def fake_specs(spec: dict[str, Any]) -> list[FakeSpec]:
+    """The fakes a SPEC.json describes; every key checked (one error line, never a traceback)."""
+    check_spec(spec)
+    try:
+        return _fake_specs(spec)
+    except (TypeError, ValueError) as exc:
+        raise QuadnetError(f"--emulate: a value of the wrong type in the spec ({exc})") from exc
+
+
+def _fake_specs(spec: dict[str, Any]) -> list[FakeSpec]:
     log = spec.get("log")
     by_imu = rows_from_log(log, int(spec.get("every", 2)), spec.get("seconds")) if log else {}
     out = []
@@ -238,17 +303,14 @@ def fake_specs(spec: dict[str, Any]) -> list[FakeSpec]:
         if log and imu not in by_imu:
             raise QuadnetError(f"--emulate: {log} has no imu/{imu}")
         rows = by_imu[imu] if log else synthetic_rows(float(spec.get("seconds", 60.0)))
-        faults = (
-            Faults(**{k: v for k, v in s.get("faults", {}).items() if k != "rng"})
-            if s.get("faults")
-            else Faults(seed=i + 1)
-        )
+        given = s.get("faults") or {}
+        faults = Faults(**_fault_values(i, given)) if given else Faults(seed=i + 1)
         out.append(
             FakeSpec(
-                s.get("mac", MACS[i % len(MACS)]),
+                str(s.get("mac", MACS[i % len(MACS)])),
                 rows,
                 synced=bool(spec.get("synced", False)),
-                start_us=s.get("start_us"),
+                start_us=None if s.get("start_us") is None else int(s["start_us"]),
                 drift_ppm=float(s.get("drift_ppm", 0.0)),
                 faults=faults,
             )
