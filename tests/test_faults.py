@@ -369,3 +369,174 @@ def test_c2_bug1_a_flight_with_a_negative_truth_offset_is_recorded_whole(tmp_pat
     source = message_counts(log)
     assert counts["truth"] == source["truth"] and counts["position"] == 32
     assert all(counts[f"imu/{k}"] == source[f"imu/{k}"] for k in range(1, 5))
+
+
+# ------------------------------------------------------------- the second campaign: degraded, flagged
+
+
+def every_sample(topic: str, **changes: object) -> Fault:
+    def fault(t: str, t_s: float, payload: bytes) -> list[tuple[str, bytes]] | None:
+        return [(t, imu_with(payload, **changes))] if t == topic else None
+
+    return fault
+
+
+@pytest.mark.parametrize(
+    ("changes", "reason"),
+    [
+        ({"drone_id": "not-its-key"}, "malformed"),  # the drone id is not its key's
+        ({"quat": {"w": 0.0, "x": 0.0, "y": 0.0, "z": 0.0}, "euler_deg": None}, "out_of_range"),  # zero quat
+    ],
+)
+def test_c2_an_imu_whose_every_sample_is_dropped_is_flagged_in_every_epoch(
+    flight, models, clean, changes: dict, reason: str
+) -> None:
+    """Campaign 2, degraded: IMU 4's samples all dropped at the boundary while the epochs said "ok" on the
+    other three (it looked merely absent). Now each epoch is degraded and says so, and it is counted."""
+    fault = every_sample("imu/4", **{k: v for k, v in changes.items() if v is not None})
+    if "euler_deg" in changes:  # a zero quaternion and no Euler: the orientation is the quaternion's
+
+        def fault(t: str, t_s: float, payload: bytes) -> list[tuple[str, bytes]] | None:
+            if t != "imu/4":
+                return None
+            msg = ImuSample.FromString(payload)
+            msg.ClearField("euler_deg")
+            msg.quat.w = msg.quat.x = msg.quat.y = msg.quat.z = 0.0
+            return [(t, msg.SerializeToString())]
+
+    r = run(flight, models, fault)
+    assert getattr(r.counters, reason) == sum(m.topic == "imu/4" for m in flight)
+    assert len(r.valid) == 40 and all(e.imus_used == (1, 2, 3) for e in r.valid)
+    assert all(e.degraded and "imu 4 dropped: every sample invalid" in e.status for e in r.valid)
+    assert r.counters.imus_left_out == 40
+
+
+def test_c2_bug3_fixes_before_the_first_imu_sample_are_bounded(models) -> None:
+    """Campaign 2, bug 3: truth fixes before the first IMU sample were kept without bound (1.8 M valid
+    fixes in 20 s: RSS 130 -> 657 MB). Now the latest 256 are held, the rest counted; and fixes faster than
+    any GNSS (closer than 10 ms on the IMU clock) are dropped, counted, afterwards too."""
+    settings = settings_for_log(read_flight_meta(HORIZONTAL_04), drone_id=DRONE, mode="rda")
+    pipe = OfflinePipeline(settings, models)
+    for j in range(100_000):
+        fix = GroundTruth(timestamp_ns=1, north_m=1.0, sensor_time_us=(j * 10_000) % (1 << 32))
+        assert pipe.decoder.truth_message(fix)
+    assert len(pipe.tracker._pending_truth) == 256
+    c = pipe.counters
+    assert (c.truth_samples, c.truth_excess) == (256, 100_000 - 256)
+    used = sum(
+        pipe.decoder.truth_message(GroundTruth(timestamp_ns=1, sensor_time_us=1_000_000_000 + j * 1000))
+        for j in range(1000)  # 1 ms apart: no GNSS's
+    )
+    assert used == 100 and c.truth_samples == 256 and len(pipe.tracker._pending_truth) == 256
+
+
+# ------------------------------------------------------------------ the second campaign: fleets
+
+
+@pytest.fixture
+def sessions():
+    """Two real Zenoh sessions on 127.0.0.1: the runtime's, and a monitor's connected to it."""
+    from runtime.edge.settings import ZenohSettings
+    from runtime.edge.transport import free_port, open_session, plan_session
+
+    port = free_port()
+    with open_session(plan_session(ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",)))) as rt:
+        plan = plan_session(ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",), listen_when_alone=False))
+        with open_session(plan) as monitor:
+            yield rt, monitor
+
+
+def fleet_of(session, models, **kwargs):
+    from runtime.edge.fleet import ANY_DRONE, Fleet
+
+    settings = settings_for_log(read_flight_meta(HORIZONTAL_04), drone_id=DRONE, mode="rda")
+    return Fleet(session, models, settings, ANY_DRONE, **kwargs)
+
+
+def feed_drone(fleet, drone: str, flight: list[Message], until_s: float) -> int:
+    """Flight 4's messages up to ``until_s`` on ``drone``'s keys, routed as the worker routes them; returns
+    how many were refused (no slot)."""
+    from runtime.edge.fleet import Kind
+
+    refused = 0
+    for m in flight:
+        if m.t_s > until_s:
+            break
+        kind, d, imu_id = fleet.route(f"quadnet/{drone}/{m.topic}")
+        if d is None:
+            refused += 1
+            continue
+        payload = m.payload
+        if kind is Kind.IMU:
+            d.decoder.imu_payload(imu_id, imu_with(payload, drone_id=drone))
+        elif kind is Kind.TRUTH:
+            d.decoder.truth_payload(payload)
+    return refused
+
+
+def test_c2_bug4_a_drone_is_never_evicted_with_an_epoch_under_way(sessions, flight, models) -> None:
+    """Campaign 2, bug 4: `--drone-idle-s 0.001` on a 20-drone fleet killed the worker (`KeyError: 't00'`):
+    the tick evicted a drone whose epoch was in the fleet's outbox, then the models' results had no drone.
+    Now a drone with an epoch under way is evicted at a later tick, and its estimate is published."""
+    import time
+
+    from runtime.edge.settings import ServiceSettings
+    from runtime.edge.transport import Inbound
+    from runtime.edge.worker import Worker
+
+    rt, _ = sessions
+    fleet = fleet_of(rt, models, drone_idle_s=0.001)
+    inbound = Inbound(rt, "quadnet/*/**", "quadnet/_runtime/_runtime/wake", 64)
+    worker = Worker(inbound, fleet, None, None, True, ServiceSettings(drone_idle_s=0.001))
+    feed_drone(fleet, "t00", flight, until_s=1.2)  # epoch 0 closed: in the outbox, not yet through models
+    assert any(item.drone_id == "t00" for item in fleet.outbox)
+    time.sleep(0.01)
+    worker._tick()  # the main thread's tick, between two samples of the batch
+    assert "t00" in fleet.drones
+    worker._models_and_emit()
+    assert [e.epoch for e in worker.estimates if e.valid] == [0]
+    worker._tick()
+    assert "t00" not in fleet.drones and fleet.fleet_counters.drones_evicted == 1
+    inbound.close()
+
+
+def test_c2_squatters_cannot_lock_a_real_drone_out(sessions, flight, models) -> None:
+    """Campaign 2, degraded: 128 ids sending one sample each (and again, to stay fresh) held every slot for
+    as long as they kept sending, and the refused drone got no word. Now a refused id that keeps sending
+    takes the slot of a drone that never closed an epoch (after its grace), is told why meanwhile (a
+    DroneStatus, rate-limited), and once it estimates keeps its slot against any squatter."""
+    import time
+
+    from proto.quadnet.v1.messages_pb2 import DroneStatus
+
+    rt, monitor = sessions
+    told: list[DroneStatus] = []
+    sub = monitor.declare_subscriber(
+        "quadnet/real/status", lambda s: told.append(DroneStatus.FromString(s.payload.to_bytes()))
+    )
+    time.sleep(0.3)  # the subscription known to the runtime's session
+    fleet = fleet_of(rt, models, max_drones=128, admission_grace_s=0.5)
+    one = flight[0]
+    for j in range(128):
+        assert feed_drone(fleet, f"squat{j}", [one], until_s=1.0) == 0
+    assert feed_drone(fleet, "real", flight[:20], until_s=1.0) == 20  # refused: every slot young
+    time.sleep(0.6)  # the squatters' grace is over
+    for j in range(128):  # and they keep sending
+        feed_drone(fleet, f"squat{j}", [one], until_s=1.0)
+    refused = feed_drone(fleet, "real", flight, until_s=3.0)
+    assert refused == fleet.admission_messages - 1 - 20  # the one that asks the 32nd time is in
+    assert "real" in fleet.drones and fleet.fleet_counters.squatters_replaced == 1
+    assert fleet.drones["real"].counters.epochs >= 1
+    # The evicted squatter comes back and keeps asking: it may take another squatter's slot, never the
+    # real drone's, which has estimated.
+    for _ in range(3 * fleet.admission_messages):
+        for j in range(128):
+            feed_drone(fleet, f"squat{j}", [one], until_s=1.0)
+        time.sleep(0.001)
+    assert "real" in fleet.drones and len(fleet.drones) == 128
+    deadline = time.monotonic() + 5
+    while not told and time.monotonic() < deadline:
+        time.sleep(0.02)
+    sub.undeclare()
+    assert told and "refused: this runtime serves 128 drones" in told[0].status
+    assert len(told) <= 2  # rate-limited: at most one a second per id

@@ -153,6 +153,32 @@ def test_silent_sensors_get_a_status_every_second() -> None:
     assert silent[-1].imu_samples > 0 and "malformed" in silent[-1].dropped
 
 
+def test_c2_a_drone_whose_every_message_is_dropped_gets_a_status_every_second() -> None:
+    """Campaign 2, degraded: a drone whose messages all fail the boundary (here: not protobuf) closed no
+    epoch and, since messages kept arriving, never got the "no input" status either: it looked alive.
+    Now it gets a status each second that says its messages arrive and are all dropped."""
+    port = free_port()
+    rt = runtime(port)
+    statuses: list[DroneStatus] = []
+    try:
+        with connect(port) as s:
+            sub = s.declare_subscriber(
+                key(DRONE, "status"),
+                lambda smp: statuses.append(DroneStatus.FromString(smp.payload.to_bytes())),
+            )
+            wait_matching(s, key(DRONE, "imu/1"))
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and len(statuses) < 2:
+                put(s, key(DRONE, "imu/1"), b"\xff" * 40)
+                time.sleep(0.01)
+            sub.undeclare()
+    finally:
+        stop(rt)
+    dropped = [m for m in statuses if "no usable sample for" in m.status]
+    assert len(dropped) >= 2, [m.status for m in statuses]
+    assert dropped[-1].dropped["malformed"] > 50 and dropped[-1].silent_s < 0.5
+
+
 def log_with(path: Path, imu_message: object, truth: bool) -> Path:
     with FlightLogWriter(path) as w:
         w.add_metadata("flight", {"trajectory": "horizontal"})

@@ -194,3 +194,41 @@ def test_a_slow_view_never_holds_the_worker_up() -> None:
         view.close()
     assert view.offered == 100 and view.dropped == 90 and view.sent == 10
     assert elapsed_s < 0.5, elapsed_s
+
+
+def test_a_viewer_sending_garbage_is_a_few_lines_on_stderr() -> None:
+    """Campaign 2: one viewer sending garbage wrote 5,611 stderr lines (foxglove-sdk logs each bad frame).
+    Now its lines are rate-limited (a few, then one every 5 s saying how many were left out), the run goes
+    on, and a real viewer still gets its messages."""
+    port = free_port()
+    flight = need_flight(HORIZONTAL_04)
+    args = ["--models", str(need_models()), "--replay", str(flight), "--speed", "4", "--quiet"]
+    rt = Proc([*args, "--foxglove", f"127.0.0.1:{port}"])
+
+    async def garbage() -> None:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                ws = await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS)
+                break
+            except (OSError, websockets.exceptions.InvalidHandshake):
+                assert time.monotonic() < deadline
+                await asyncio.sleep(0.05)
+        async with ws:
+            for _ in range(2000):
+                await ws.send(b"\xff\x00garbage")
+                await ws.send('{"op": "nonsense"}')
+            await asyncio.sleep(0.5)
+
+    async def both() -> dict:
+        return (await asyncio.gather(garbage(), watch(f"ws://127.0.0.1:{port}", deadline_s=40)))[1]
+
+    try:
+        got = asyncio.run(both())
+        assert rt.wait(60) == 0, rt.output()
+    finally:
+        rt.kill()
+    sdk = [line for line in rt.stderr if "Invalid message" in line]
+    assert 2 <= len(sdk) <= 20 and all(line.startswith("runtime: foxglove: ") for line in sdk), len(sdk)
+    assert len(got["messages"]["position"]) >= 30
+    assert "Traceback" not in "\n".join(rt.output())

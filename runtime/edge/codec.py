@@ -84,7 +84,7 @@ class Decoder:
         n = len(payload)
         if n > self.max_payload:
             self.counters.oversize += 1
-            return
+            return self._refused(topic_imu_id)
         self._parsed_bytes += n
         if self._parsed_bytes >= _RENEW_BYTES:
             self._renew()
@@ -93,20 +93,28 @@ class Decoder:
             msg.ParseFromString(payload)
         except DecodeError:
             self.counters.malformed += 1
-            return
+            return self._refused(topic_imu_id)
         if msg.drone_id != self.drone_id:
             self.counters.malformed += 1
-            return
+            return self._refused(topic_imu_id)
         stamp_ns = msg.timestamp_ns
         if stamp_ns > _MAX_TIMESTAMP_NS:
             self.counters.out_of_range += 1
-            return
+            return self._refused(topic_imu_id)
         used = self.imu_message(topic_imu_id, msg, stamp_ns)
+        if not used:
+            self._refused(topic_imu_id)
         if self.on_input is not None and topic_imu_id is not None:
             if used and not self._held:
                 self.on_input(imu_topic(topic_imu_id), msg)
             else:
                 self._hand_on(topic_imu_id, msg, used)
+
+    def _refused(self, topic_imu_id: int | None) -> None:
+        """A sample on an IMU's key that the tracker did not take: the tracker flags an IMU whose every
+        sample is dropped (e.g. one that sends another drone's id), which would else look merely absent."""
+        if topic_imu_id is not None:
+            self.tracker.refused(topic_imu_id)
 
     def _hand_on(self, imu_id: int, msg: ImuSample, used: bool) -> None:
         """``on_input`` around a clock jump: a held sample is kept (a copy); a confirmed jump hands on the

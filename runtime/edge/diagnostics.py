@@ -37,6 +37,7 @@ DROP_REASONS = (
     "duplicate",
     "out_of_order",
     "clock_jump",
+    "truth_excess",
 )
 # An epoch's latency, stage by stage: last sample's publish -> its window closed (Zenoh in, decoding the
 # batch up to it, the windows) -> the rest of the batch -> models -> heading and dead reckoning -> encoded
@@ -58,6 +59,9 @@ class Counters:
     duplicate: int = 0
     out_of_order: int = 0
     clock_jump: int = 0  # samples of a clock jump that the IMU's next samples did not confirm
+    # fixes past what a GNSS gives: closer than min_truth_interval_s on the IMU clock, or past the
+    # max_pending_truth held before the first IMU sample (the oldest go)
+    truth_excess: int = 0
     clock_rebased: int = 0  # confirmed jumps that re-based an IMU onto the others' clock
     epochs_skipped: int = 0  # epochs a clock jump left without data, skipped at once
     epochs: int = 0  # closed epochs, with or without an estimate

@@ -23,6 +23,7 @@ from google.protobuf.message import Message
 
 from proto.quadnet.v1.messages_pb2 import DroneStatus, PositionEstimate
 from runtime.core.errors import QuadnetError
+from runtime.core.ratelimit import RateLimit
 from runtime.core.topics import (
     BRIDGE_STATUS_TOPIC,
     KEY_PREFIX,
@@ -38,9 +39,11 @@ from runtime.edge.inference import ModelSet
 from runtime.edge.navigator import Navigator
 from runtime.edge.settings import TrackerSettings
 from runtime.edge.tracker import ClosedEpoch, EpochHead, LookAhead, Tracker
-from runtime.edge.transport import KeyPut
+from runtime.edge.transport import KeyPut, encoding_of
 
 ANY_DRONE = "*"
+_SEARCH_S = 0.05  # a full fleet is searched for a squatter's slot at most this often
+_STATUS_ENCODING = encoding_of(DroneStatus)
 WAKE_TOPIC = "_runtime/wake"  # the worker's session-local wake-up samples (runtime.edge.transport.Inbound)
 _FLEET_WAKE_DRONE = "_runtime"
 
@@ -64,6 +67,9 @@ class Drone:
     keys: list[str] = field(default_factory=list)  # its cached routes
     last_input_s: float = 0.0  # host monotonic time of its last input message
     last_status_s: float = 0.0
+    admitted_s: float = 0.0  # when it got its slot (host monotonic)
+    last_used_s: float = 0.0  # when the tracker last took one of its samples (set by the worker's tick)
+    used_at_tick: int = 0  # its imu_samples at that tick
 
 
 @dataclass
@@ -71,8 +77,10 @@ class FleetCounters:
     """Inputs no drone could be charged with."""
 
     unroutable: int = 0  # not a quadnet/{drone}/... key of a usable drone id
-    too_many_drones: int = 0  # a new drone id while ``max_drones`` were served
+    too_many_drones: int = 0  # a new drone id's messages while ``max_drones`` were served
     drones_evicted: int = 0  # drones silent for ``drone_idle_s``, dropped with their state
+    squatters_replaced: int = 0  # drones that never closed an epoch, evicted for one that kept sending
+    refusals_published: int = 0  # DroneStatus messages that told a refused drone why (rate-limited)
 
 
 Route = tuple[Kind, Drone | None, int | None]
@@ -96,7 +104,14 @@ def check_drone(drone: str) -> str:
 class Fleet:
     """Memory is bounded whatever arrives: at most ``max_drones`` drones, each with fixed-size rings and a
     handful of cached routes; a drone that sends nothing for ``drone_idle_s`` is evicted (``evict_idle``)
-    and a new id beyond the limit is dropped and counted."""
+    and a new id beyond the limit is dropped and counted.
+
+    Admission a squatter cannot win: a slot held by a drone that has never closed an epoch (ids that send
+    a sample now and then, to keep slots) is given up, after ``admission_grace_s``, to a refused id that
+    keeps sending (``admission_messages`` of its messages refused, counted in a small table of the latest
+    refused ids): the never-estimated drone with the fewest samples goes (``squatters_replaced``). A drone
+    that has closed an epoch is never evicted for another, and a refused drone is told why on its status
+    key (a ``DroneStatus`` at most once a second per id, ``refusal_statuses_per_s`` in all)."""
 
     def __init__(
         self,
@@ -107,6 +122,9 @@ class Fleet:
         on_input: Callable[[str, Message], None] | None = None,
         max_drones: int = 128,
         drone_idle_s: float = 30.0,
+        admission_messages: int = 32,
+        admission_grace_s: float = 5.0,
+        refusal_statuses_per_s: float = 10.0,
     ) -> None:
         """``drone``: one id or ``ANY_DRONE``. ``settings`` are every tracker's, with its own drone id."""
         self.session = session
@@ -123,6 +141,14 @@ class Fleet:
         self.retired = Counters()  # what evicted drones had counted
         self.routes: dict[str, Route] = {wake_key(drone): (Kind.WAKE, None, None)}
         self._max_routes = 16 * self.max_drones + 16
+        self.admission_messages = admission_messages
+        self.admission_grace_s = admission_grace_s
+        # Refused ids -> their refused messages since they were first refused (least recently refused first).
+        self._asking: dict[str, int] = {}
+        self._max_asking = 4 * self.max_drones + 64
+        self._next_search_s = 0.0  # a full fleet is searched for a squatter at most every _SEARCH_S
+        self._refusal_per_id = RateLimit(per_s=1.0, burst=1, max_keys=self._max_asking)
+        self._refusal_all = RateLimit(per_s=refusal_statuses_per_s, burst=int(refusal_statuses_per_s) + 1)
         if drone != ANY_DRONE:
             self.drone(drone)  # a single drone's tracker and publisher exist from the start
 
@@ -130,7 +156,7 @@ class Fleet:
         """The drone's pipeline, made on its first input; None past ``max_drones``."""
         d = self.drones.get(drone_id)
         if d is None:
-            if len(self.drones) >= self.max_drones:
+            if len(self.drones) >= self.max_drones and not self._make_room(drone_id):
                 self.fleet_counters.too_many_drones += 1
                 return None
             settings = replace(self.settings, drone_id=drone_id)
@@ -150,10 +176,68 @@ class Fleet:
             )
             status = KeyPut(self.session, key(drone_id, STATUS_TOPIC), DroneStatus, remote_only=True)
             decoder = Decoder(tracker, self.on_input)
+            now = time.monotonic()
             d = self.drones[drone_id] = Drone(
-                decoder, tracker, navigator, publisher, status, counters, last_input_s=time.monotonic()
+                decoder,
+                tracker,
+                navigator,
+                publisher,
+                status,
+                counters,
+                last_input_s=now,
+                admitted_s=now,
+                last_used_s=now,
             )
         return d
+
+    def _make_room(self, drone_id: str) -> bool:
+        """A refused id's message: room for it when it has kept asking and a squatter's slot can go."""
+        now = time.monotonic()
+        asking = self._asking
+        n = asking.pop(drone_id, 0) + 1
+        asking[drone_id] = n
+        if len(asking) > self._max_asking:
+            del asking[next(iter(asking))]
+        if n >= self.admission_messages and now >= self._next_search_s:
+            self._next_search_s = now + _SEARCH_S
+            victim = self._squatter(now)
+            if victim is not None:
+                self._evict(victim)
+                self.fleet_counters.squatters_replaced += 1
+                del asking[drone_id]
+                return True
+        self._tell_refused(drone_id, n)
+        return False
+
+    def _squatter(self, now: float) -> str | None:
+        """The drone to give up for a newcomer: never closed an epoch, held its slot for the grace period,
+        fewest samples (then the oldest); none with an epoch under way."""
+        busy = {item.drone_id for item in self.outbox}
+        best: tuple[int, float, str] | None = None
+        for drone_id, d in self.drones.items():
+            if d.counters.epochs or now - d.admitted_s < self.admission_grace_s or drone_id in busy:
+                continue
+            rank = (d.counters.imu_samples, d.admitted_s, drone_id)
+            if best is None or rank < best:
+                best = rank
+        return None if best is None else best[2]
+
+    def _tell_refused(self, drone_id: str, refused: int) -> None:
+        if not (self._refusal_per_id.allow(drone_id) and self._refusal_all.allow()):
+            return
+        why = (
+            f"refused: this runtime serves {self.max_drones} drones (--max-drones), {refused} message(s) "
+            f"refused; a slot held by a drone that has not estimated for {self.admission_grace_s:g} s goes "
+            f"to a drone that keeps sending"
+        )
+        msg = DroneStatus(drone_id=drone_id, published_ns=time.time_ns(), status=why)
+        self.session.put(
+            key(drone_id, STATUS_TOPIC),
+            msg.SerializeToString(),
+            encoding=_STATUS_ENCODING,
+            allowed_destination=zenoh.Locality.REMOTE,
+        )
+        self.fleet_counters.refusals_published += 1
 
     def route(self, key_expr: str) -> Route:
         """The route of a key expression seen for the first time (cached for the drones served)."""
@@ -190,14 +274,20 @@ class Fleet:
         """Drop the drones that sent nothing for ``drone_idle_s`` (a fleet runtime only)."""
         if self.pattern != ANY_DRONE:
             return []
-        gone = [i for i, d in self.drones.items() if now_s - d.last_input_s > self.drone_idle_s]
+        busy = {item.drone_id for item in self.outbox}  # an epoch under way: evicted at a later tick
+        gone = [
+            i for i, d in self.drones.items() if now_s - d.last_input_s > self.drone_idle_s and i not in busy
+        ]
         for drone_id in gone:
-            d = self.drones.pop(drone_id)
-            for k in d.keys:
-                self.routes.pop(k, None)
-            self.retired.add(d.counters)
+            self._evict(drone_id)
             self.fleet_counters.drones_evicted += 1
         return gone
+
+    def _evict(self, drone_id: str) -> None:
+        d = self.drones.pop(drone_id)
+        for k in d.keys:
+            self.routes.pop(k, None)
+        self.retired.add(d.counters)
 
     def counters(self) -> Counters:
         """Every drone's counters added up, the evicted ones' included."""

@@ -12,6 +12,8 @@ the wall clock at handling, as in a recording.
 from __future__ import annotations
 
 import collections
+import logging
+import sys
 import threading
 from collections.abc import Sequence
 from typing import Any
@@ -20,9 +22,14 @@ from google.protobuf.message import Message
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from runtime.core.errors import QuadnetError
+from runtime.core.ratelimit import RateLimit, route_logger
 from runtime.edge.settings import ViewSettings
 
 SERVER_NAME = "quadnet-runtime"
+# foxglove-sdk logs each bad frame a viewer sends (Python logging, logger "foxglove.websocket..."): one
+# viewer sending garbage wrote 5,611 stderr lines. Its lines go to stderr rate-limited, per logger and level.
+SDK_LOGGER = "foxglove"
+SDK_LINES = RateLimit(per_s=0.2, burst=5)
 
 
 class LiveView:
@@ -38,6 +45,7 @@ class LiveView:
             ) from exc
         self._foxglove = foxglove
         self.settings = settings
+        self._log_handler = route_logger(SDK_LOGGER, sys.stderr, "runtime: foxglove", SDK_LINES)
         self._context = foxglove.Context()  # this run's channels only (several runtimes in one process)
         try:
             self._server = foxglove.start_server(
@@ -48,6 +56,7 @@ class LiveView:
                 message_backlog_size=settings.client_backlog_messages,
             )
         except (RuntimeError, OSError) as exc:
+            self._unroute_log()
             raise QuadnetError(
                 f"--foxglove {settings.host}:{settings.port}: cannot serve there: {exc}"
             ) from exc
@@ -102,3 +111,9 @@ class LiveView:
         self._stop.set()
         self._thread.join(2.0)
         self._server.stop()
+        self._unroute_log()
+
+    def _unroute_log(self) -> None:
+        logger = logging.getLogger(SDK_LOGGER)
+        logger.removeHandler(self._log_handler)
+        logger.propagate = True

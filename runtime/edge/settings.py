@@ -116,6 +116,11 @@ class TrackerSettings:
     disagreement_ratio: float = 3.0
     # GNSS (truth) is trusted for this long from the start: initial position and heading offset.
     truth_alignment_s: float = 5.0
+    # No GNSS gives fixes faster than 100 Hz: a fix this close to the previous one on the IMU clock is
+    # dropped (``truth_excess``), and so is the oldest of the fixes held for the first IMU sample past
+    # this many (what bounds the memory a flood of valid fixes can take).
+    min_truth_interval_s: float = 0.01
+    max_pending_truth: int = 256
     # Positive: an event at truth time tau appears at IMU time tau + offset (the flight log's metadata).
     imu_to_truth_offset_s: float = 0.0
     # Per-IMU ring buffer size; 512 samples hold 4.3 s at 120 Hz (a window, its neighbours and the silence
@@ -145,6 +150,8 @@ class TrackerSettings:
             raise QuadnetError(
                 f"imu_to_truth_offset_s must be within +-10 s, got {self.imu_to_truth_offset_s}"
             )
+        if not (0 <= self.min_truth_interval_s <= 1 and 1 <= self.max_pending_truth <= 100_000):
+            raise QuadnetError("min_truth_interval_s must be within 0..1 s and max_pending_truth 1..100000")
         if self.ring_capacity_samples < 256:
             raise QuadnetError(f"ring_capacity_samples must be >= 256, got {self.ring_capacity_samples}")
         if not (

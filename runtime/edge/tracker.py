@@ -28,6 +28,7 @@ Inputs the tracker cannot use are dropped and counted by reason in ``Counters``;
 
 from __future__ import annotations
 
+import collections
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -114,8 +115,14 @@ class Tracker:
         self._agreement = Agreement(settings.disagreement_ratio)
         self._catch_up_s = max(4.0 / spec.sample_rate_hz, 0.05)
         self._leader_t_s = -math.inf  # the latest sample time of any IMU: epochs may close past it
-        # Fixes before the first IMU sample: (north, east, down, sensor_time_us or None).
-        self._pending_truth: list[tuple[float, float, float, int | None]] = []
+        # Fixes before the first IMU sample: (north, east, down, sensor_time_us or None), the latest
+        # ``max_pending_truth``.
+        self._pending_truth: collections.deque[tuple[float, float, float, int | None]] = collections.deque()
+        self._last_truth_us: int | None = None  # the last fix's sensor_time_us (unwrapped), if it had one
+        self._min_truth_us = round(settings.min_truth_interval_s * 1e6)
+        # Configured IMU ids none of whose samples reached the tracker, that sent some since the last close
+        # (every one dropped at the boundary): flagged in the epoch, as a silent IMU is.
+        self._refused: set[int] = set()
         self._head: tuple[EpochHead, dict[int, WindowPrefix], Verdict] | None = None
         # The counter readings of the samples a confirmed clock jump let in with the last add_imu (a
         # recording's decoder writes the held messages then; runtime.edge.codec); None: no confirmation
@@ -127,6 +134,11 @@ class Tracker:
     def held_samples(self) -> int:
         """Samples held for a clock jump's confirmation (neither used nor dropped yet)."""
         return self._clocks.held
+
+    def refused(self, imu_id: int) -> None:
+        """A sample on ``imu_id``'s key was dropped before it reached ``add_imu`` (the decoder says)."""
+        if imu_id not in self._imus and 1 <= imu_id <= self.settings.max_imus:
+            self._refused.add(imu_id)
 
     def held_of(self, imu_id: int) -> int:
         """The IMU's samples held for a clock jump's confirmation."""
@@ -210,7 +222,7 @@ class Tracker:
         if t_s > self._leader_t_s:
             self._leader_t_s = t_s
             if self._pending_truth:
-                pending, self._pending_truth = self._pending_truth, []
+                pending, self._pending_truth = self._pending_truth, collections.deque()
                 for n, e, d, sensor_us in pending:
                     self._place_truth(n, e, d, sensor_us)
         if self._leader_t_s >= self._last_grid_s:
@@ -231,10 +243,24 @@ class Tracker:
         IMU-to-truth offset applied) the fix is placed there. Without, it is placed at the IMUs' clock when
         it arrived, plus the configured offset: a replay publishes in log-time order and Zenoh keeps that
         order within one subscriber, so that is the fix's own time to within one IMU sample, live, at any
-        replay speed, and offline."""
-        self.counters.truth_samples += 1
+        replay speed, and offline. A fix closer than ``min_truth_interval_s`` to the previous one (by
+        their ``sensor_time_us``) is no GNSS's: dropped (``truth_excess``)."""
+        counters = self.counters
+        if sensor_time_us is not None:
+            last = self._last_truth_us
+            t_us = sensor_time_us if last is None else nearest_branch_us(sensor_time_us, last)
+            if last is not None and abs(t_us - last) < self._min_truth_us:
+                counters.truth_excess += 1
+                return False
+            self._last_truth_us = t_us
+        counters.truth_samples += 1
         if self._clocks.origin_us is None:  # placed when the first IMU sample gives the clock
-            self._pending_truth.append((north_m, east_m, down_m, sensor_time_us))
+            pending = self._pending_truth
+            if len(pending) >= self.settings.max_pending_truth:
+                pending.popleft()  # the oldest: no longer counted as used
+                counters.truth_samples -= 1
+                counters.truth_excess += 1
+            pending.append((north_m, east_m, down_m, sensor_time_us))
         else:
             self._place_truth(north_m, east_m, down_m, sensor_time_us)
         return True
@@ -367,14 +393,18 @@ class Tracker:
         disagree = self._agreement.accept(ahead)
         for imu_id in disagree:
             del windows[imu_id]
+        refused = sorted(i for i in self._refused if i not in self._imus)
+        self._refused = set()
         self._advance(k + 1)
         self.counters.epochs += 1
-        self.counters.imus_left_out += len(silent) + len(gaps) + len(disagree)
+        self.counters.imus_left_out += len(silent) + len(gaps) + len(disagree) + len(refused)
         self.counters.imus_disagreeing += len(disagree)
         problems = [f"imu {','.join(map(str, silent))} silent"] if silent else []
         if gaps:
             problems.append(f"imu {','.join(map(str, gaps))} gap")
         problems += [f"imu {i} left out: {why}" for i, why in sorted(disagree.items())]
+        if refused:
+            problems.append(f"imu {','.join(map(str, refused))} dropped: every sample invalid")
         window_end_ns = max((stamps[i] for i in windows), default=0)
         ids = tuple(sorted(windows))
         x = to_model_input(model_rows([windows[i] for i in ids], self.settings.mode)) if ids else None
@@ -400,6 +430,6 @@ class Tracker:
                 yaw=sums,
                 ahrs_samples=ahrs,
                 problems=problems,
-                degraded=len(ids) < len(self._imus),
+                degraded=len(ids) < len(self._imus) or bool(refused),
             )
         )

@@ -146,7 +146,11 @@ class Worker(threading.Thread):
         results = self.inference.run(items)
         t1 = time.perf_counter()
         drones = self.fleet.drones
-        estimates = [drones[r.epoch.drone_id].navigator.finish_epoch(r) for r in results]
+        # (A drone is evicted only without an epoch under way: runtime.edge.fleet; a result of one that is
+        # gone all the same has nobody to go to.)
+        estimates = [
+            drones[r.epoch.drone_id].navigator.finish_epoch(r) for r in results if r.epoch.drone_id in drones
+        ]
         t2 = time.perf_counter()
         self._emit(estimates)
         t3 = time.perf_counter()
@@ -181,13 +185,28 @@ class Worker(threading.Thread):
         return False
 
     def _tick(self) -> None:
-        """A drone whose IMUs have all been silent for a second gets a status each second (the tracker
-        cannot close epochs without samples, so nothing else would say so); idle drones are evicted."""
+        """A drone whose IMUs have all been silent for a second, or whose messages have all been dropped
+        for a second, gets a status each second (the tracker cannot close epochs without samples, so
+        nothing else would say so); idle drones are evicted."""
         now = time.monotonic()
+        every_s = self.silent_status_s
         for drone in self.fleet.drones.values():
-            silent_s = now - drone.last_input_s
-            if silent_s >= self.silent_status_s and now - drone.last_status_s >= self.silent_status_s:
+            used = drone.counters.imu_samples
+            if used != drone.used_at_tick:
+                drone.used_at_tick, drone.last_used_s = used, now
+            if now - drone.last_status_s < every_s:
+                continue
+            silent_s, unused_s = now - drone.last_input_s, now - drone.last_used_s
+            if silent_s >= every_s:
                 self._status(drone, drone.tracker.next_epoch, f"no estimate: no input for {silent_s:.1f} s")
+            elif unused_s >= every_s:
+                dropped = sum(drone.counters.dropped().values())
+                self._status(
+                    drone,
+                    drone.tracker.next_epoch,
+                    f"no estimate: no usable sample for {unused_s:.1f} s (messages arrive, every one "
+                    f"dropped: {dropped} so far, by reason in dropped)",
+                )
         self.fleet.evict_idle(now)
 
     def _status(self, drone: Drone, epoch: int, why: str) -> None:
@@ -226,7 +245,7 @@ class Worker(threading.Thread):
                 drone = drones.get(est.drone_id)
                 if drone is not None:
                     self._status(drone, est.epoch, est.status)
-            else:
+            elif est.drone_id in drones:
                 now = time.time_ns()
                 msg = to_message(est, now)
                 drones[est.drone_id].publisher.put(msg.SerializeToString())
