@@ -49,8 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
         usage="%(prog)s [OPTIONS]            serve: IMU samples in over Zenoh, a position per epoch out\n"
         "       %(prog)s COMMAND [OPTIONS]    replay, router, bridge or bench (%(prog)s COMMAND --help)",
         description="QuadNet-MIMU edge runtime: IMU samples in over Zenoh, a 3D position per epoch out. "
-        "Exit status: 0 done (or stopped by SIGINT/SIGTERM while serving), 2 a usage or input error (one "
-        "line), 130 interrupted (SIGINT) before a replay or benchmark finished.",
+        "Exit status: 0 done (or stopped by SIGINT/SIGTERM while serving), 1 a replay that delivered "
+        "nothing, 2 a usage or input error (one line), 130 / 143 stopped by SIGINT / SIGTERM before a "
+        "replay or benchmark finished.",
     )
     parser.add_argument(
         "--version",

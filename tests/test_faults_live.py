@@ -237,6 +237,30 @@ def test_c2_bug2_an_unfinished_recording_is_never_overwritten(tmp_path: Path) ->
     assert left.read_bytes() == before and not (tmp_path / "run.mcap").exists()
 
 
+def test_c2_a_replay_says_what_it_could_not_deliver_and_a_stopped_one_is_not_done() -> None:
+    """Campaign 2: `runtime replay` printed "done" and exited 0 with nobody to deliver to, and SIGTERM on an
+    unfinished replay exited 0. Now its last line counts what no subscriber matched, a replay that
+    delivered nothing exits 1, and one stopped by SIGTERM (or SIGINT) before its end exits 143 (130)."""
+    log = str(need_flight(HORIZONTAL_04))
+    nobody = Proc(["replay", log, "--max", "--wait-s", "0.2", "--listen", endpoint(free_port())])
+    assert nobody.wait(60) == 1, nobody.output()
+    assert "not delivered: 19603 with no matching subscriber" in nobody.stderr[-1], nobody.stderr
+    assert nobody.stderr[-1].endswith("nothing delivered")
+    port = free_port()
+    listening = plan_session(ZenohSettings(listen=(endpoint(port),)))
+    with open_session(listening) as s:  # a subscriber: delivered, until the replay is stopped half way
+        got: list[int] = []
+        sub = s.declare_subscriber("quadnet/**", lambda _sample: got.append(1))
+        unfinished = Proc(["replay", log, "--connect", endpoint(port)])
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and len(got) < 1000:
+            time.sleep(0.05)
+        unfinished.signal(signal.SIGTERM)
+        assert unfinished.wait(10) == 143, unfinished.output()
+        sub.undeclare()
+    assert unfinished.stderr[-1].startswith("replay: stopped: ") and "every one" in unfinished.stderr[-1]
+
+
 def test_a_replay_without_truth_and_with_a_zenoh_config_file_still_summarises(tmp_path: Path) -> None:
     """Bugs 14 and 15: with `--zenoh-config {}` the session keeps loopback and no scouting, the replay runs;
     a log without truth ends in a summary that says so."""

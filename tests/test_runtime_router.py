@@ -135,6 +135,14 @@ def test_two_runtimes_share_four_drones_behind_a_router_across_its_restart() -> 
             assert replay.wait(60) == 0, replay.output()
             time.sleep(0.5)
             got = monitor.snapshot()
+        # What the replay published while no router was up reached nobody, and its last line says so
+        # (campaign 2: it said "done" and nothing of the 2,408 samples lost across an outage).
+        last = replay.stderr[-1]
+        done = re.search(
+            r"replay: done: (\d+) messages .* not delivered: (\d+) with no matching subscriber", last
+        )
+        assert done, replay.output()
+        published, unmatched = int(done[1]), int(done[2])
         for rt in runtimes.values():
             rt.signal(signal.SIGTERM)
             assert rt.wait(10) == 0, rt.output()
@@ -163,6 +171,13 @@ def test_two_runtimes_share_four_drones_behind_a_router_across_its_restart() -> 
         counters = counters_of(runtimes[pattern])
         assert counters["estimates"] == sum(len(e) for e in drones.values())
         assert counters["drones"] == 2 and counters["duplicate"] == 0
+    received_inputs = sum(counters_of(rt)["received"] for rt in runtimes.values())
+    print(
+        f"replay: {published} published, {unmatched} with no subscriber, runtimes received {received_inputs}"
+    )
+    # At 4x, 0.1-0.6 s of outage is 4 drones x 480 samples/s x 4 x that; the samples in flight when the link
+    # dropped are lost uncounted (they had a subscriber when they were put).
+    assert unmatched > 100 and received_inputs <= published - unmatched
 
 
 def make_certs(out: Path) -> Path:
@@ -228,6 +243,16 @@ def test_mutual_tls_and_access_control_with_the_shipped_configs(tmp_path: Path) 
             for _ in range(5):  # a runtime's certificate: its IMU samples are dropped, its estimates pass
                 rogue.put("quadnet/rogue/imu/1", b"x")
                 rogue.put("quadnet/rogue/position", b"x")
+                rogue.put("quadnet/rogue/status", b"x")
+                rogue.put("quadnet/rogue/bridge/status", b"x")
+            # What a bridge puts besides its samples: its status (campaign 2: the shipped access control
+            # dropped every bridge/status, its put rule listing imu and truth only).
+            with tls_session(tmp_path, "publisher-tls.json5", endpoint) as bridge:
+                time.sleep(0.3)
+                for _ in range(5):
+                    bridge.put("quadnet/drone1/bridge/status", b"x")
+                    bridge.put("quadnet/drone1/position", b"x")  # not a publisher's to put
+                time.sleep(0.3)
             config = ["--zenoh-config", str(CONFIGS / "publisher-tls.json5"), "--connect", endpoint]
             replay = Proc(["replay", str(flight), "--max", *config], cwd=tmp_path)
             procs.append(replay)
@@ -252,5 +277,7 @@ def test_mutual_tls_and_access_control_with_the_shipped_configs(tmp_path: Path) 
         for p in procs:
             p.kill()
     assert inputs(got) == published > 19_000  # every sample and truth message of the flight, through mTLS
-    assert got["quadnet/drone1/position"] == counters_of(rt)["estimates"] >= 39
-    assert got["quadnet/rogue/position"] == 5 and got.get("quadnet/rogue/imu/1", 0) == 0, dict(got)
+    assert got["quadnet/drone1/position"] == counters_of(rt)["estimates"] >= 39  # not the bridge's 5
+    assert got["quadnet/rogue/position"] == got["quadnet/rogue/status"] == 5, dict(got)
+    assert got.get("quadnet/rogue/imu/1", 0) == got.get("quadnet/rogue/bridge/status", 0) == 0, dict(got)
+    assert got["quadnet/drone1/bridge/status"] == 5, dict(got)

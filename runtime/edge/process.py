@@ -8,16 +8,20 @@ import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-# The exit status of a command that SIGINT stopped before it finished (the shell's 128 + SIGINT). A serving
-# command (the runtime without --replay, the router) has no end of its own: SIGINT/SIGTERM is how it
-# stops, with 0.
+# The exit status of a command that a signal stopped before it finished: the shell's 128 + the signal (130
+# SIGINT, 143 SIGTERM), so that a script or a service manager can tell an unfinished replay from a finished
+# one. A serving command (the runtime without --replay, the router, the bridge) has no end of its own:
+# SIGINT/SIGTERM is how it stops, with 0.
 EXIT_INTERRUPTED = 128 + signal.SIGINT
+EXIT_TERMINATED = 128 + signal.SIGTERM
+# A publisher that ran to its end but delivered nothing (no subscriber matched any of its messages).
+EXIT_UNDELIVERED = 1
 
 
 def exit_status(caught: list[int]) -> int:
-    """What a command that ends by itself returns once done or stopped: 0, or EXIT_INTERRUPTED when
-    SIGINT stopped it (SIGTERM is a requested clean stop: 0)."""
-    return EXIT_INTERRUPTED if caught and caught[0] == signal.SIGINT else 0
+    """What a command that ends by itself returns once done or stopped: 0, or 128 + the first signal that
+    stopped it (EXIT_INTERRUPTED, EXIT_TERMINATED)."""
+    return 128 + caught[0] if caught else 0
 
 
 @contextmanager

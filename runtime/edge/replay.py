@@ -10,6 +10,12 @@ its last sample), falling back to full speed when no estimate makes progress (no
 A fleet from one process: ``--drone`` repeated plays the flight once per drone, each on its own keys,
 ``--stagger-s`` apart; ``--start-at`` lines several replay processes up on the wall clock, and
 ``--duration-s`` loops the flight with its clocks continued (as one longer flight) for long runs.
+
+What could not be delivered is counted: a message published while no subscriber matched its key (nobody
+subscribed yet, or no router link: a router outage), from each publisher's matching status, and a message
+Zenoh refused (its put raised). A put that a router's access control denies is dropped at the router
+without a word to the publisher (Zenoh 1.x: its matching status still says matched), so that one the
+replay cannot count.
 """
 
 from __future__ import annotations
@@ -49,6 +55,13 @@ class ReplayStats:
     # Timed replays: how far the publishing fell behind the schedule at worst (CPU-starved publisher, or
     # Zenoh holding it back); a benchmark whose publishers lag did not offer the load it claims.
     max_late_s: float = 0.0
+    unmatched: int = 0  # published while no subscriber matched the key (not delivered)
+    refused: int = 0  # puts Zenoh refused (raised)
+
+    @property
+    def delivered(self) -> int:
+        """Published to at least one matching subscriber (as far as the publisher can know)."""
+        return self.published - self.unmatched - self.refused
 
 
 class _Progress:
@@ -173,18 +186,29 @@ def replay_log(
         ]
         for d in drones
     ]
+    matched = [[True] * len(topics) for _ in drones]
+    listeners = [
+        _watch_matching(p, matched[k], i)
+        for k, per_drone in enumerate(publishers)
+        for i, p in enumerate(per_drone)
+    ]
     _wait_for_subscribers(publishers, truth, settings, stop)
     progress = _Progress()
     feedback = None
     if settings.max_speed:
         feedback = session.declare_subscriber(key("*", POSITION_TOPIC), progress.callback)
     counts = [[0] * len(topics) for _ in drones]
+    lost = [0, 0]  # unmatched, refused
     t0_wall = time.monotonic()
     try:
-        flow_waits, max_late_ns = _play(script, publishers, drones, counts, truth, settings, progress, stop)
+        flow_waits, max_late_ns = _play(
+            script, publishers, drones, counts, truth, settings, progress, stop, matched, lost
+        )
     finally:
         if feedback is not None:
             feedback.undeclare()
+        for listener in listeners:
+            listener.undeclare()
         for per_drone in publishers:
             for p in per_drone:
                 p.undeclare()
@@ -196,7 +220,20 @@ def replay_log(
         flow_waits,
         {d: sum(c) for d, c in zip(drones, counts, strict=True)},
         max_late_ns / 1e9,
+        lost[0],
+        lost[1],
     )
+
+
+def _watch_matching(publisher: zenoh.Publisher, flags: list[bool], i: int) -> zenoh.MatchingListener:
+    """``flags[i]`` follows whether ``publisher`` has a matching subscriber (a Zenoh callback: stores)."""
+
+    def changed(status: zenoh.MatchingStatus) -> None:
+        flags[i] = status.matching
+
+    listener = publisher.declare_matching_listener(changed)
+    flags[i] = publisher.matching_status.matching
+    return listener
 
 
 def _wait_for_subscribers(
@@ -220,6 +257,8 @@ def _play(
     settings: ReplaySettings,
     progress: _Progress,
     stop: threading.Event,
+    matched: list[list[bool]],
+    lost: list[int],
 ) -> tuple[int, int]:
     """The publishing loop. Drone k plays the log from ``start + k * stagger_s``, one group of messages
     sharing a log time (the IMUs' samples of one tick) at a time; everything due within ``_HORIZON_NS``
@@ -266,6 +305,7 @@ def _play(
             flow_waits += waited
             continue
         pubs, count, drone_suffix, shift_us = publishers[k], counts[k], suffix[k], loop * loop_us
+        live = matched[k]
         end = group_end[i]
         for j in range(i, end):
             stamp = time_ns()
@@ -281,7 +321,13 @@ def _play(
                 payload = base[j] + drone_suffix + imu_stamp.SerializeToString()
                 if flow_control:
                     pending[k].append(stamp)
-            pubs[topic].put(payload)
+            try:
+                pubs[topic].put(payload)
+            except zenoh.ZError:
+                lost[1] += 1
+            else:
+                if not live[topic]:
+                    lost[0] += 1
             count[topic] += 1
         i = end
         if i == n:

@@ -9,8 +9,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from runtime.edge.arguments import zenoh_options, zenoh_settings
-from runtime.edge.process import exit_status, stop_on_signals
-from runtime.edge.replay import replay_log, replay_topics
+from runtime.edge.process import EXIT_UNDELIVERED, exit_status, stop_on_signals
+from runtime.edge.replay import ReplayStats, replay_log, replay_topics
 from runtime.edge.settings import DEFAULTS
 from runtime.edge.transport import open_session, plan_session
 
@@ -112,8 +112,20 @@ def run(args: argparse.Namespace) -> int:
     where = f"quadnet/{drones[0]}/" if len(drones) == 1 else f"{len(drones)} drones"
     print(
         f"replay: {how}: {stats.published} messages of {args.log} on {where} in {stats.wall_s:.2f} s"
-        f" (at worst {stats.max_late_s * 1e3:.1f} ms behind schedule)",
+        f" (at worst {stats.max_late_s * 1e3:.1f} ms behind schedule); {undelivered_text(stats)}",
         file=sys.stderr,
         flush=True,
     )
-    return exit_status(caught)
+    if caught:
+        return exit_status(caught)
+    return EXIT_UNDELIVERED if stats.published and not stats.delivered else 0
+
+
+def undelivered_text(stats: ReplayStats) -> str:
+    """What the replay could not deliver, in the words of its last line."""
+    if not stats.unmatched and not stats.refused:
+        return "every one to a matching subscriber"
+    parts = [f"{stats.unmatched} with no matching subscriber (none subscribed, or no router link)"]
+    if stats.refused:
+        parts.append(f"{stats.refused} refused by Zenoh")
+    return f"not delivered: {', '.join(parts)}" + ("" if stats.delivered else ": nothing delivered")
