@@ -218,6 +218,11 @@ def test_bad_user_input_is_one_line_and_overwrites_nothing(tmp_path: Path) -> No
     copy.write_bytes(log.read_bytes())
     one_error_line(Proc(["--models", models, "--replay", str(copy), "--record", str(copy)]), "overwrite")
     assert copy.read_bytes() == log.read_bytes()
+    # Campaign 2: --diagnostics onto a directory failed only at the end of the run.
+    one_error_line(
+        Proc(["--models", models, "--replay", str(log), "--max", "--diagnostics", str(tmp_path / "dir")]),
+        "--diagnostics",
+    )
     assert not list(tmp_path.glob("*.partial"))
 
 

@@ -8,6 +8,7 @@ import re
 import shutil
 import signal
 import subprocess
+import sys
 import threading
 import time
 from collections import defaultdict
@@ -178,6 +179,54 @@ def test_two_runtimes_share_four_drones_behind_a_router_across_its_restart() -> 
     # At 4x, 0.1-0.6 s of outage is 4 drones x 480 samples/s x 4 x that; the samples in flight when the link
     # dropped are lost uncounted (they had a subscriber when they were put).
     assert unmatched > 100 and received_inputs <= published - unmatched
+
+
+SLOW_SUBSCRIBER = """
+import sys, time
+from runtime.edge.settings import ZenohSettings
+from runtime.edge.transport import open_session, plan_session
+with open_session(plan_session(ZenohSettings(mode="client", connect=(sys.argv[1],)))) as s:
+    got = []
+    sub = s.declare_subscriber("quadnet/**", lambda smp: (got.append(1), time.sleep(0.05)))
+    print("subscribed", flush=True)
+    while True:
+        time.sleep(1)
+"""
+
+
+def test_c2_the_router_exits_within_2_s_under_load() -> None:
+    """Campaign 2: under load the router took 4.6-4.75 s to exit (2 s promised): a link blocked toward a
+    stalled subscriber (congestion control BLOCK) holds Zenoh's close up. Now a close that has not finished
+    within 1.5 s is cut, and says so."""
+    flight = need_flight(HORIZONTAL_04)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    rtr = router(endpoint)
+    procs = [rtr]
+    try:
+        rtr.wait_for(rf"router: listening on {re.escape(endpoint)}")
+        slow = subprocess.Popen(
+            [sys.executable, "-c", SLOW_SUBSCRIBER, endpoint], cwd=ROOT, stdout=subprocess.PIPE, text=True
+        )
+        try:
+            assert slow.stdout is not None and slow.stdout.readline().strip() == "subscribed"
+            config = ["--zenoh-config", str(CONFIGS / "client.json5"), "--connect", endpoint]
+            drones = [a for d in ("a", "b", "c", "d") for a in ("--drone", d)]
+            replay = Proc(["replay", str(flight), "--max", *drones, *config])
+            procs.append(replay)
+            time.sleep(4)  # the slow subscriber's link full: the router's sending to it blocks
+            assert replay.proc.poll() is None  # held back by the stalled subscriber
+            t0 = time.monotonic()
+            rtr.signal(signal.SIGTERM)
+            rc = rtr.wait(15)
+            elapsed = time.monotonic() - t0
+        finally:
+            slow.kill()
+            slow.wait(5)
+    finally:
+        for p in procs:
+            p.kill()
+    assert rc == 0 and elapsed < 2.0, (rc, elapsed, rtr.output())
+    assert rtr.stderr[-1].startswith("router: stopped by SIGTERM"), rtr.output()
 
 
 def make_certs(out: Path) -> Path:

@@ -152,6 +152,18 @@ def stages_line(rec: Mapping[str, Any]) -> str | None:
     return f"runtime: latency stages p50 ms: {parts} batches={rec['batches']}"
 
 
+def check_record_path(path: Path) -> None:
+    """Before anything runs: the record can go there (else the run would fail only at its end)."""
+    path = Path(path)
+    if path.is_dir():
+        raise QuadnetError(f"--diagnostics {path} is a directory; give a file name, e.g. {path / 'run.json'}")
+    parent = path.resolve().parent
+    if not parent.is_dir():
+        raise QuadnetError(f"--diagnostics {path}: {parent} is not a directory")
+    if not os.access(parent, os.W_OK):
+        raise QuadnetError(f"--diagnostics {path}: cannot write in {parent}")
+
+
 def write_record(path: Path, rec: Mapping[str, Any]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     try:

@@ -4,14 +4,20 @@ zenoh-python runs a real router (``mode: "router"``), the same as ``zenohd`` wit
 replays, bridges and monitors connect to it as clients (``--zenoh-mode client --connect ENDPOINT``, or the
 client configs in ``runtime/deploy/zenoh/``) and it routes between them, with TLS and access control
 from its json5 config. Where ``zenohd`` exists, ``zenohd -c runtime/deploy/zenoh/router.json5`` runs the
-same configuration. It serves until SIGINT/SIGTERM and closes its session on every exit path.
+same configuration. It serves until SIGINT/SIGTERM and closes its session on every exit path, within
+``CLOSE_BUDGET_S``: under load a link blocked toward a stalled client (congestion control BLOCK) holds
+Zenoh's close up for seconds (measured: 6.9 s with a slow subscriber beside three replays), so a close that
+has not finished by then is cut short by ending the process (the clients see the router go, as on any
+restart, and reconnect).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import threading
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -22,6 +28,8 @@ from runtime.edge.transport import open_session, plan_session
 # Zenoh's own default port, on loopback unless the config file or --listen says otherwise (the project's
 # safe default: a router for other machines is a deliberate choice, made in its config).
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+# From the signal to the end of the process: the README promises 2 s.
+CLOSE_BUDGET_S = 1.5
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -79,11 +87,20 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
             flush=True,
         )
-        while not stop.wait(0.5):
+        while not stop.wait(0.1):
             pass
-    print(
-        f"router: stopped by {signal_name(caught[0])}" if caught else "router: stopped",
-        file=sys.stderr,
-        flush=True,
-    )
+        stopped_at = time.monotonic()
+        how = f"router: stopped by {signal_name(caught[0])}" if caught else "router: stopped"
+        closer = threading.Thread(target=session.close, name="quadnet-router-close", daemon=True)
+        closer.start()
+        closer.join(max(0.1, CLOSE_BUDGET_S - (time.monotonic() - stopped_at)))
+        if closer.is_alive():  # a blocked link holds the close up: cut it, as a restart would
+            print(
+                f"{how} (links still blocked after {CLOSE_BUDGET_S:g} s were cut)",
+                file=sys.stderr,
+                flush=True,
+            )
+            sys.stdout.flush()
+            os._exit(0)
+    print(how, file=sys.stderr, flush=True)
     return 0

@@ -112,6 +112,8 @@ def run_service(run: RunSettings, out: TextIO = sys.stdout, err: TextIO = sys.st
         )
     if run.record is not None:
         check_recording_path(run.record, source=run.replay)
+    if run.diagnostics is not None:
+        diagnostics.check_record_path(run.diagnostics)
     meta = read_flight_meta(run.replay) if run.replay else {}
     trajectory = run.trajectory or (trajectory_of(meta) if run.replay else None)
     # Models first: a bad models directory fails before any Zenoh session or subscription exists.
