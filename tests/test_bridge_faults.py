@@ -88,6 +88,10 @@ def test_faults_dropped_link_loss_stall_wrap_reboot_refused_sync_battery_power_o
         await at(2.0, "battery", lambda: f4.set_battery(5))
         await at(3.0, "link_loss", f1.link_loss)
         reboot = asyncio.create_task(at(5.0, "reboot", lambda: f3.reboot(1.0)))
+        # The stall once imu 1 streams again after the link loss (on a busy machine its reconnect may take
+        # longer than the schedule: a stall while it is down would not be one).
+        while not (bridge.stats[1].state == State.STREAMING and bridge.stats[1].reconnects >= 1):
+            await asyncio.sleep(0.02)
         await at(6.5, "stall", lambda: asyncio.sleep(0, setattr(f1.faults, "drop_next", 90)))  # 1.5 s silent
         await at(8.5, "power_off", f4.power_off)
         await reboot
@@ -205,3 +209,74 @@ def test_no_mtu_exchange_fails_the_sensor_and_a_small_mtu_falls_back_to_rate_qua
     assert (last[2].payload, last[2].mtu, last[3].payload) == ("rate", 40, "custom5")
     # imu 3, untouched: Custom mode 5 with the orientation.
     assert all(m.HasField("quat") and m.HasField("euler_deg") for m in data.imu[3])
+
+
+def test_c2_bug5_a_link_lost_during_a_reconnect_is_retried_not_the_end_of_the_sensor() -> None:
+    """Campaign 2, bug 5: a link lost during a reconnect (bleak cancels the pending start_notify: a
+    CancelledError) ended that sensor's supervision without a log line: in 3 of 3 runs of eight link
+    losses IMU 1 never came back. Now each is a failed attempt, said and retried, and IMU 1 streams again."""
+    specs = [FakeSpec(MACS[0], synthetic_rows(60.0)), FakeSpec(MACS[1], synthetic_rows(60.0))]
+    settings = BridgeSettings(drone_id=DRONE, sensors=sensors(2), sync="off")
+
+    async def script(world: World, bridge: Bridge) -> None:
+        await streaming(bridge)
+        f1 = world.fakes[0]
+        for _ in range(8):
+            world.notify_faults[MACS[0]] = 2  # the next two reconnects lose their link in start_notify
+            await f1.link_loss()
+            await asyncio.sleep(0.1)
+            await streaming(bridge, timeout_s=20)
+
+    with collector(DRONE) as sub:
+
+        async def main() -> tuple[World, Bridge]:
+            world = await World.create(specs, speed=SPEED)
+            return world, await fly(world, settings, sub.port, script)
+
+        world, bridge = asyncio.run(main())
+    assert bridge.stats[1].reconnects >= 8 and world.notify_faults[MACS[0]] == 0
+    assert "connect failed: the link went down during the exchange" in events(bridge, 1)
+    assert bridge.stats[1].state == State.STOPPED and bridge.stats[1].samples > 0
+    s1 = check_stream(sub.data.imu[1], world.fakes[0].rows)
+    assert s1.rows[-1] > s1.rows[0]
+
+
+def test_c2_a_sensor_refusing_every_connect_holds_no_other_back_and_is_said() -> None:
+    """Campaign 2: a sensor refusing every connect held the one-at-a-time connect lock through all its
+    attempts (the others started at 15.3 s instead of 4.5 s; a healthy reconnect took 11 s instead of 2-3 s),
+    and a sensor that never connected was no log line. Now the lock is taken per attempt and the sensors
+    come up side by side; the refusing one is said (rate-limited) and retried in the background."""
+    specs = [FakeSpec(MACS[k], synthetic_rows(60.0)) for k in range(3)]
+    settings = BridgeSettings(drone_id=DRONE, sensors=sensors(3), sync="off")
+    took: dict[str, float] = {}
+
+    async def script(world: World, bridge: Bridge) -> None:
+        t0 = world.clock.now()
+        while not all(bridge.stats[k].state == State.STREAMING for k in (2, 3)):
+            assert world.clock.now() - t0 < 30, bridge.stats
+            await asyncio.sleep(0.02)
+        took["start"] = world.clock.now() - t0
+        await world.clock.sleep(1.0)
+        t1 = world.clock.now()
+        await world.fakes[1].link_loss()
+        await asyncio.sleep(0.05)
+        while bridge.stats[2].state != State.STREAMING:
+            assert world.clock.now() - t1 < 30, bridge.stats
+            await asyncio.sleep(0.02)
+        took["reconnect"] = world.clock.now() - t1
+        while not any(imu == 1 and "connect failed" in text for imu, text, _ in bridge.events):
+            assert world.clock.now() - t0 < 60, bridge.stats
+            await asyncio.sleep(0.05)
+
+    with collector(DRONE) as sub:
+
+        async def main() -> tuple[World, Bridge]:
+            world = await World.create(specs, speed=SPEED)
+            world.connect_faults[MACS[0]] = 10**6  # imu 1 refuses every connect
+            return world, await fly(world, settings, sub.port, script)
+
+        _, bridge = asyncio.run(main())
+    assert took["start"] < 6.0 and took["reconnect"] < 4.0, took
+    assert bridge.stats[1].state != State.STREAMING and 1 not in sub.data.imu
+    said = [text for imu, text, warning in bridge.events if imu == 1 and warning]
+    assert said and all("connect failed" in t for t in said) and len(said) < 20, said

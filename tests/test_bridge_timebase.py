@@ -191,3 +191,24 @@ def test_a_rate_is_needed_first() -> None:
     tb = TimeBase(lambda s: None)
     with pytest.raises(Exception, match="set_rate"):
         tb.add(1, 0, 0, False)
+
+
+def test_c2_bug6_a_garbage_sensor_clock_keeps_the_time_base_bounded() -> None:
+    """Campaign 2, bug 6: a sensor whose SampleTimeFine is garbage (a clock break at every sample) made a
+    new group per sample and kept them all (one hour at 60 Hz: 215,971 groups, +136 MB). Now a segment's
+    group goes with it: the time base holds one per sensor (and the synced one), and the output stays
+    monotonic, every break counted."""
+    rng = random.Random(7)
+    out: list[Stamped] = []
+    tb = TimeBase(out.append)
+    tb.set_rate(1, RATE)
+    tb.set_rate(2, RATE)
+    n = 20_000
+    for j in range(n):
+        arrival = int(j * PERIOD_US)
+        tb.add(1, rng.randrange(WRAP), arrival, synced=False)
+        tb.add(2, int(5_000_000 + j * PERIOD_US) % WRAP, arrival + 300, synced=True)
+    assert len(tb._groups) <= 2, len(tb._groups)
+    assert tb.breaks[1] > n // 2
+    common = [s.common_us for s in out if s.imu_id == 1]
+    assert all(b > a for a, b in itertools.pairwise(common))

@@ -15,6 +15,8 @@ one that reports a power off is retried at the longest backoff; one whose link c
 from __future__ import annotations
 
 import asyncio
+import collections
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -28,10 +30,21 @@ from runtime.bridge.sensor import LINK_ERRORS, BleBackend, DotSession
 from runtime.bridge.settings import BridgeSettings
 from runtime.bridge.timebase import Stamped, TimeBase
 from runtime.core.errors import QuadnetError
+from runtime.core.ratelimit import RateLimit
 from runtime.core.topics import imu_topic
 
 State = BridgeSensorStatus.State
 _LATENCY_SLOTS = 1 << 16  # the last this many arrival-to-publish latencies are kept (bench, diagnostics)
+_LINK_DOWN = "the link went down during the exchange"
+_EVENTS_KEPT = 4096
+_DIGITS = re.compile(r"\d+(\.\d+)?")
+
+
+def _not_ours() -> bool:
+    """A CancelledError that is not this task's own cancellation: bleak cancels a pending GATT call (e.g.
+    start_notify) when its link goes away; that is a link error, not the bridge stopping."""
+    task = asyncio.current_task()
+    return task is not None and task.cancelling() == 0
 
 
 @dataclass
@@ -67,7 +80,10 @@ class Bridge:
         self.recorder = recorder
         self.log = log
         self.stop = asyncio.Event()
-        self.events: list[tuple[int, str, bool]] = []  # (imu id, what happened, a warning?): logs, tests
+        # (imu id, what happened, a warning?): the latest, for the recording's notes and the tests
+        self.events: collections.deque[tuple[int, str, bool]] = collections.deque(maxlen=_EVENTS_KEPT)
+        # A sensor failing in a loop says so a few times, then every few seconds (with a count).
+        self._said = RateLimit(per_s=0.2, burst=3)
         lock = asyncio.Lock()
         self.sessions = {
             spec.imu_id: DotSession(spec, settings, backend, lock, self._on_sample, self._on_event)
@@ -75,6 +91,7 @@ class Bridge:
         }
         self.stats = {k: SensorStats() for k in self.sessions}
         self.timebase = TimeBase(self._publish, settings.timebase)
+        self._late: dict[int, asyncio.Task] = {}  # bring-ups still going when the others started
         self._messages = {k: ImuSample(drone_id=settings.drone_id, imu_id=k) for k in self.sessions}
         self._direct_perf_ns = -1  # the notification being handled: its sample is published at once
         self.latency_ns = np.zeros(_LATENCY_SLOTS, np.int64)
@@ -102,21 +119,24 @@ class Bridge:
                 w.cancel()
         finally:
             self.stop.set()
-            for t in tasks:
+            for t in [*tasks, *self._late.values()]:
                 t.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
             await self._shutdown()
 
     async def _start(self) -> None:
-        for session in self.sessions.values():
-            if not self.stop.is_set():
-                await self._bring_up(session)
-        up = [s for s in self.sessions.values() if s.connected]
+        # Side by side (each connect attempt takes the one-at-a-time lock): one sensor that does not come
+        # up must not hold the others back. Those up when the rest have settled (no bring-up finished for
+        # ``startup_settle_s``) are synchronised and started; a later one joins when it comes (unsynced).
+        tasks = {k: asyncio.create_task(self._bring_up(s), name=f"up{k}") for k, s in self.sessions.items()}
+        await self._settle(list(tasks.values()))
+        self._late = {k: t for k, t in tasks.items() if not t.done()}
+        up = [s for k, s in self.sessions.items() if s.connected and k not in self._late]
         sync = self.settings.sync
         if len(up) > 1 and (sync == "on" or (sync == "auto" and not all(s.synced for s in up))):
             await self._synchronise(up)
-        for session in self.sessions.values():
-            if session.connected and not self.stop.is_set():
+        for k, session in self.sessions.items():
+            if session.connected and k not in self._late and not self.stop.is_set():
                 await self._start_streaming(session)
         if self.settings.heading_reset:
             await self.clock.sleep(0.5)  # the filter's orientation first; then every yaw to 0 (3.6)
@@ -124,6 +144,24 @@ class Bridge:
                 if session.connected and session.mode.has_orientation:
                     ok = await self._guarded(session, session.reset_heading())
                     self._on_event(session, "heading reset" if ok else "heading reset refused", not ok)
+
+    async def _settle(self, pending: list[asyncio.Task]) -> None:
+        """Until every bring-up is done, or one is up and none finished for ``startup_settle_s``."""
+        waiting = set(pending)
+        any_up = False
+        while waiting and not self.stop.is_set():
+            settle = self.settings.startup_settle_s
+            timer = asyncio.ensure_future(self.clock.sleep(settle)) if any_up else None
+            stopper = asyncio.ensure_future(self.stop.wait())
+            extra = {stopper} | ({timer} if timer is not None else set())
+            done, _ = await asyncio.wait(waiting | extra, return_when=asyncio.FIRST_COMPLETED)
+            for t in extra:
+                t.cancel()
+            finished = done & waiting
+            waiting -= finished
+            any_up = any_up or any(t.result() for t in finished)
+            if not finished:  # the timer: the rest are slow, they join later
+                return
 
     async def _bring_up(self, session: DotSession) -> bool:
         stats = self.stats[session.imu_id]
@@ -134,7 +172,13 @@ class Bridge:
             await session.configure()
             await session.sync_status()
         except LINK_ERRORS as exc:
-            stats.detail = f"connect failed: {exc}"
+            self._on_event(session, f"connect failed: {exc}", True)
+            await session.disconnect()
+            return False
+        except asyncio.CancelledError:
+            if not _not_ours():
+                raise
+            self._on_event(session, f"connect failed: {_LINK_DOWN}", True)
             await session.disconnect()
             return False
         if stats.streamed and session.synced != was_synced:
@@ -156,6 +200,11 @@ class Bridge:
         except LINK_ERRORS as exc:
             stats.detail = f"start failed: {exc}"
             return False
+        except asyncio.CancelledError:
+            if not _not_ours():
+                raise
+            self._on_event(session, f"start failed: {_LINK_DOWN}", True)
+            return False
         if stats.streamed:
             stats.reconnects += 1
         stats.streamed = True
@@ -164,7 +213,27 @@ class Bridge:
         return True
 
     async def _supervise(self, session: DotSession) -> None:
-        """Keep one sensor streaming: watch it, and reconnect it in the background when it drops."""
+        """Keep one sensor streaming, whatever its link does: a supervision never ends before the bridge
+        stops (an error it did not expect is said, and the sensor reconnected after a pause)."""
+        late = self._late.pop(session.imu_id, None)
+        if late is not None and await late and not self.stop.is_set():
+            await self._start_streaming(session)  # up after the others started: joins unsynced
+        while not self.stop.is_set():
+            try:
+                await self._keep_streaming(session)
+                return
+            except Exception as exc:  # never the end of a sensor: said, then reconnected
+                self._on_event(session, f"supervision error {type(exc).__name__}: {exc}: reconnecting", True)
+            except asyncio.CancelledError:
+                if not _not_ours():
+                    raise
+                self._on_event(session, f"{_LINK_DOWN}: reconnecting", True)
+            await session.disconnect()
+            if await self._sleep(self.settings.reconnect_backoff_s[1]):
+                return
+
+    async def _keep_streaming(self, session: DotSession) -> None:
+        """Watch one sensor, and reconnect it in the background when it drops."""
         stats = self.stats[session.imu_id]
         first, last = self.settings.reconnect_backoff_s
         backoff = first
@@ -221,6 +290,10 @@ class Bridge:
                 started.append(s)
             except LINK_ERRORS as exc:
                 self._on_event(s, f"start sync failed: {exc}", True)
+            except asyncio.CancelledError:
+                if not _not_ours():
+                    raise
+                self._on_event(s, f"start sync failed: {_LINK_DOWN}", True)
         for s in sensors:
             await s.disconnect()
         if await self._sleep(self.settings.sync_wait_s):
@@ -235,7 +308,9 @@ class Bridge:
                     await s.configure()
                     await s.sync_status()
                     break
-                except LINK_ERRORS as exc:
+                except (*LINK_ERRORS, asyncio.CancelledError) as exc:
+                    if isinstance(exc, asyncio.CancelledError) and not _not_ours():
+                        raise
                     await s.disconnect()
                     if self.clock.now_us() > deadline:
                         self._on_event(s, f"not back after the sync: {exc}", True)
@@ -265,6 +340,11 @@ class Bridge:
             return await op  # type: ignore[misc]
         except LINK_ERRORS as exc:
             self._on_event(session, f"{exc}", True)
+            return None
+        except asyncio.CancelledError:
+            if not _not_ours():
+                raise
+            self._on_event(session, _LINK_DOWN, True)
             return None
 
     async def _sleep(self, seconds: float) -> bool:
@@ -329,9 +409,16 @@ class Bridge:
     # -------------------------------------------------------------------------------- status, events
 
     def _on_event(self, session: DotSession, text: str, warning: bool) -> None:
-        self.events.append((session.imu_id, text, warning))
+        """An event in the status (``detail``) and the log; the same kind of event over and over (digits
+        aside) is logged rate-limited, saying how many were left out."""
         self.stats[session.imu_id].detail = text
-        self.log(f"bridge: imu{session.imu_id}: {'warning: ' if warning else ''}{text}")
+        key = (session.imu_id, warning, _DIGITS.sub("#", text))
+        if not self._said.allow(key):
+            return
+        self.events.append((session.imu_id, text, warning))
+        line = f"bridge: imu{session.imu_id}: {'warning: ' if warning else ''}{text}"
+        n = self._said.take_suppressed(key)
+        self.log(f"{line} ({n} more like it not shown)" if n else line)
 
     async def _status_loop(self) -> None:
         self._status_at_us = self.clock.now_us()

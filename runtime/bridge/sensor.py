@@ -71,6 +71,17 @@ SampleSink = Callable[["DotSession", int, int, int, int, P.Quat | None, P.Vec3, 
 EventSink = Callable[["DotSession", str, bool], None]  # (session, what happened, is it a warning)
 
 
+def _locked_client(lock: asyncio.Lock) -> type[BleakClient]:
+    """bleak's client whose every connect attempt holds ``lock`` (BlueZ refuses concurrent connects)."""
+
+    class OneConnectAtATime(BleakClient):
+        async def connect(self, *args: Any, **kwargs: Any) -> None:
+            async with lock:
+                await super().connect(*args, **kwargs)
+
+    return OneConnectAtATime
+
+
 class DotSession:
     def __init__(
         self,
@@ -128,15 +139,17 @@ class DotSession:
         )
         if device is None:
             raise LinkError(f"not advertising within {self.settings.scan_timeout_s:g} s (off or away?)")
-        async with self.connect_lock:
-            self.client = await establish_connection(
-                BleakClient,
-                device,
-                f"imu{self.imu_id}",
-                disconnected_callback=self._on_disconnect,
-                max_attempts=self.settings.connect_attempts,
-                **self.backend.client_kwargs,
-            )
+        # The lock is held for one attempt at a time (the client's connect takes it), the library's pauses
+        # between attempts are outside it: a sensor that refuses every connect must not hold the others'
+        # connects back (all its retries under the lock: the others started 10 s late).
+        self.client = await establish_connection(
+            _locked_client(self.connect_lock),
+            device,
+            f"imu{self.imu_id}",
+            disconnected_callback=self._on_disconnect,
+            max_attempts=self.settings.connect_attempts,
+            **self.backend.client_kwargs,
+        )
         try:
             self.info = P.parse_device_info(await self._read(P.DEVICE_INFO))
             if self.info.mac != self.address and ":" in self.address:

@@ -49,6 +49,9 @@ class BridgeSettings:
     # The BLE connect: finding the advertising sensor, then bleak-retry-connector's attempts.
     scan_timeout_s: float = 10.0
     connect_attempts: int = 4
+    # At the start the sensors come up side by side; once one is up and none has finished coming up (or
+    # failing) for this long, those up are started and the others join when they come.
+    startup_settle_s: float = 3.0
     # Between reconnection attempts of one sensor: doubling from the first to the last.
     reconnect_backoff_s: tuple[float, float] = (0.5, 5.0)
     # Synchronisation (XD0506P 5.3.5): reconnect this long after StartSync (the sync takes ~12 s), and give
@@ -81,7 +84,14 @@ class BridgeSettings:
             raise QuadnetError(f"--filter must be one of {', '.join(FILTER_PROFILES)}")
         if self.trajectory not in TRAJECTORIES:
             raise QuadnetError(f"--trajectory must be one of {', '.join(TRAJECTORIES)}")
-        for name in ("silence_s", "scan_timeout_s", "sync_wait_s", "sync_give_up_s", "status_period_s"):
+        for name in (
+            "silence_s",
+            "scan_timeout_s",
+            "sync_wait_s",
+            "sync_give_up_s",
+            "status_period_s",
+            "startup_settle_s",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise QuadnetError(f"{name} must be a positive number of seconds, got {value}")

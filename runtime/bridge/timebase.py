@@ -217,6 +217,11 @@ class TimeBase:
 
     def _start_segment(self, imu_id: int, s: _Sensor, raw_us: int, arrival_us: int, synced: bool) -> None:
         self._end_warmup(imu_id, s)  # a segment cut short before its warm-up ended (rare): what it has
+        old = s.group
+        if old is not None and not old.fixed and self._groups.get(old.name) is old:
+            # A segment's own group ends with it (a garbage clock breaking at every sample made one group
+            # per sample: 215,971 in an hour at 60 Hz, +136 MB); the synced group is everyone's and stays.
+            del self._groups[old.name]
         s.segments += 1
         s.claims_sync = synced
         group = self._groups.get(SYNCED_GROUP) if synced else None

@@ -55,7 +55,9 @@ def address_text(address: Address) -> str:
 
 class BumbleBleakClient(BaseBleakClient):
     """kwargs: ``bumble_central`` (the central's Device); ``connect_faults``: a dict shared with the test,
-    {address: n}: the next n connects to that address fail as BlueZ's transient abort does."""
+    {address: n}: the next n connects to that address fail as BlueZ's transient abort does;
+    ``notify_faults``, the same for start_notify: the link drops during the call, which then raises
+    ``asyncio.CancelledError`` (bleak cancels the pending call of a link that goes away)."""
 
     def __init__(
         self,
@@ -63,6 +65,7 @@ class BumbleBleakClient(BaseBleakClient):
         *,
         bumble_central: Device,
         connect_faults: dict[str, int] | None = None,
+        notify_faults: dict[str, int] | None = None,
         mtu: int = 247,
         **kwargs: Any,
     ) -> None:
@@ -76,6 +79,7 @@ class BumbleBleakClient(BaseBleakClient):
         self._central = bumble_central
         self._want_mtu = mtu
         self._connect_faults = connect_faults if connect_faults is not None else {}
+        self._notify_faults = notify_faults if notify_faults is not None else {}
         self._connection: Any = None
         self._peer: Peer | None = None
         self._characteristics: dict[int, Any] = {}
@@ -207,6 +211,10 @@ class BumbleBleakClient(BaseBleakClient):
     ) -> None:
         proxy = self._proxy(characteristic)
         assert self._peer is not None
+        if self._notify_faults.get(self.address, 0) > 0:
+            self._notify_faults[self.address] -= 1
+            await self.disconnect()
+            raise asyncio.CancelledError()
         await self._att(self._peer.subscribe(proxy, lambda value: callback(bytearray(value))))
 
     async def stop_notify(self, characteristic: BleakGATTCharacteristic) -> None:
@@ -233,13 +241,21 @@ class BumbleBleakScanner(BaseBleakScanner):
         self._active = scanning_mode != "passive"
 
     async def start(self) -> None:
+        # Several scanners at once share the central's one scan, as BlueZ's discovery sessions share the
+        # adapter's (one's stop must not end another's).
         self.seen_devices = {}
-        self._central.on("advertisement", self._on_advertisement)
-        await self._central.start_scanning(active=self._active, filter_duplicates=False)
+        central = self._central
+        central.on("advertisement", self._on_advertisement)
+        central.bleak_scanners = getattr(central, "bleak_scanners", 0) + 1  # type: ignore[attr-defined]
+        if central.bleak_scanners == 1:
+            await central.start_scanning(active=self._active, filter_duplicates=False)
 
     async def stop(self) -> None:
-        await self._central.stop_scanning()
-        self._central.remove_listener("advertisement", self._on_advertisement)
+        central = self._central
+        central.remove_listener("advertisement", self._on_advertisement)
+        central.bleak_scanners -= 1  # type: ignore[attr-defined]
+        if central.bleak_scanners == 0:
+            await central.stop_scanning()
 
     def _on_advertisement(self, advertisement: Any) -> None:
         name, manufacturer, tx_power = None, {}, None

@@ -149,6 +149,7 @@ class World:
         self.central = make_device(self.link, "bridge", CENTRAL_ADDRESS)
         self.fakes: list[FakeDot] = []
         self.connect_faults: dict[str, int] = {}
+        self.notify_faults: dict[str, int] = {}
         self.finished = asyncio.Event()
         self._anchor: tuple[float, int] | None = None  # (simulated s, recorded us) of the first row due
 
@@ -178,6 +179,7 @@ class World:
                 "backend": BumbleBleakClient,
                 "bumble_central": self.central,
                 "connect_faults": self.connect_faults,
+                "notify_faults": self.notify_faults,
             },
             scanner_kwargs={"backend": BumbleBleakScanner, "bumble_central": self.central},
             clock=self.clock,
