@@ -119,7 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=DEFAULTS.service.max_drones,
         metavar="N",
-        help="with --drone '*': serve at most N drones, drop new ids beyond (default %(default)s)",
+        help="with --drone '*': serve at most N drones, refuse new ids beyond (default %(default)s); memory: "
+        "about 0.6 MB a drone served above the runtime's own 130 MB (measured: 128 drones flooding valid "
+        "samples peaked at 200 MB), so 1000 drones need about 0.7 GB",
     )
     parser.add_argument(
         "--drone-idle-s",
@@ -133,7 +135,10 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=DEFAULTS.tracker.limits.max_payload_bytes,
         metavar="B",
-        help="drop input messages larger than B bytes unparsed (default %(default)s)",
+        help="drop input messages larger than B bytes unparsed (default %(default)s); memory: Zenoh drops "
+        "messages over B + 1 KiB (at least 16 KiB) before they are queued, the receive queue pins at most "
+        "128 MiB of them and each drone's decoder up to 256 KiB + B (measured peak with 128 drones "
+        "flooding: 200 MB at the default, 372 MB at 65536)",
     )
     parser.add_argument("--int8", action="store_true", help="run the int8 copies of the models")
     parser.add_argument(

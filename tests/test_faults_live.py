@@ -19,7 +19,8 @@ from runtime.edge.transport import free_port, open_session, plan_session
 from runtime.flightlog import FlightLogWriter, iter_messages, message_counts, read_flight_meta
 
 DRONE = "drone1"
-# What the runtime may hold whatever arrives (README "Failure behaviour"); measured here: 212 MB at peak.
+# What the runtime may hold whatever arrives at the default limits (README "Failure behaviour"); measured
+# with `python -m runtime.bench.memory`: 200 MB at peak.
 RSS_BOUND_MB = 300
 
 
@@ -125,6 +126,21 @@ def test_floods_of_oversized_payloads_and_foreign_drone_ids_keep_memory_bounded(
     # Zenoh drops most 10 MB messages at its limit; any that came through are dropped unparsed too.
     assert rec["counters"]["oversize"] >= 2000 and rec["counters"]["malformed"] >= 20_000
     assert rss < RSS_BOUND_MB, f"peak RSS {rss:.0f} MB"
+
+
+def test_c2_bug3_a_flood_of_valid_fixes_before_any_imu_sample_keeps_memory_bounded(tmp_path: Path) -> None:
+    """Campaign 2, bug 3, through the memory benchmark's entry point (`python -m runtime.bench.memory`):
+    valid truth fixes on a drone that has sent no IMU sample were all kept (1.8 M in 20 s: 130 -> 657 MB;
+    600 MB measured here before). Now 256 are held, the rest counted, and the peak stays bounded."""
+    import json
+
+    from runtime.bench import memory
+
+    out = tmp_path / "memory.json"
+    assert memory.main(["--models", str(need_models()), "--quick", "--only", "truth", "--out", str(out)]) == 0
+    (r,) = json.loads(out.read_text())
+    assert r["truth_samples"] == 256 and r["truth_excess"] + 256 == r["received"] > 100_000, r
+    assert r["peak_rss_mb"] < RSS_BOUND_MB, r
 
 
 def test_silent_sensors_get_a_status_every_second() -> None:

@@ -129,8 +129,9 @@ def run_pipeline(mode: str, tmp: Path, record: bool, intruder: bool) -> Pipeline
                 )
             replay = Proc(["replay", str(flight), "--max", "--connect", endpoint(runtime_port)])
             assert replay.wait(60) == 0, replay.output()
-            for other in others:
-                assert other.wait(60) == 0, other.output()
+            for other in others:  # nobody subscribes to the intruder's keys: it says so, exit 1
+                assert other.wait(60) == 1, other.output()
+                assert other.stderr[-1].endswith("nothing delivered"), other.output()
             received = positions.wait_count(n_expected, idle_s=0.3)
             rt.signal(signal.SIGINT)
             assert rt.wait(10) == 0, rt.output()

@@ -15,6 +15,7 @@ one over loopback (the README's first command), and the run ends with the summar
 
 from __future__ import annotations
 
+import json
 import sys
 import threading
 import time
@@ -39,6 +40,7 @@ from runtime.edge.settings import DEFAULTS, RunSettings, TrackerSettings, ZenohS
 from runtime.edge.taps import Taps, contract_topics, viewer_topics
 from runtime.edge.transport import LOOPBACK, Inbound, SessionPlan, connected_to, open_session, plan_session
 from runtime.edge.worker import FLUSH, STOP, TICK, Worker
+from runtime.edge.zenoh_config import inbound_message_bytes, queue_capacity
 from runtime.flightlog import check_recording_path, read_flight, read_flight_meta
 
 TICK_PERIOD_S = 0.5
@@ -92,6 +94,14 @@ def _replay_peer(plan: SessionPlan) -> ZenohSettings:
     return ZenohSettings(mode="peer", connect=targets, listen_when_alone=False)
 
 
+def _message_limit(plan: SessionPlan) -> int:
+    """The session's message limit as Zenoh has it (a config file may have set its own)."""
+    try:
+        return int(json.loads(plan.config.get_json("transport/link/rx/max_message_size")))
+    except (ValueError, TypeError):
+        return inbound_message_bytes(1 << 20)
+
+
 def _tracker_settings(run: RunSettings, meta: dict, fleet_mode: bool) -> TrackerSettings:
     # With '*' every drone's tracker gets these settings with its own id (set when it first shows up).
     base_id = DEFAULTS.tracker.drone_id if fleet_mode else run.drone_id
@@ -121,7 +131,8 @@ def run_service(run: RunSettings, out: TextIO = sys.stdout, err: TextIO = sys.st
         run.models_dir, trajectory, run.precision, run.service.onnx_threads, run.streaming, run.model
     )
     tracker_settings = _tracker_settings(run, meta, fleet_mode)
-    plan = plan_session(run.zenoh)
+    message_bytes = inbound_message_bytes(run.limits.max_payload_bytes)
+    plan = plan_session(replace(run.zenoh, max_message_bytes=message_bytes))
     replay_zenoh = _replay_peer(plan) if run.replay else None
     stop = threading.Event()
     with stop_on_signals(stop) as caught, long_lived_heap():
@@ -218,7 +229,8 @@ def _serve(
         fleet.routes[drones.wake] = (Kind.WAKE, None, None)  # a pattern's wake key is not the fleet's
         # One subscriber for every input: Zenoh keeps the publish order within a subscriber, not across two,
         # and the truth messages are placed on the IMU clock by their order among the samples.
-        inbound = Inbound(session, drones.key, drones.wake, run.service.queue_capacity_messages)
+        capacity = queue_capacity(run.service.queue_capacity_messages, _message_limit(plan))
+        inbound = Inbound(session, drones.key, drones.wake, capacity)
         printer = None if run.quiet else EpochPrinter(out, tag_drone=fleet.pattern == ANY_DRONE)
         worker = Worker(
             inbound, fleet, taps, printer, keep_estimates=run.replay is not None, settings=run.service

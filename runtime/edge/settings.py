@@ -172,6 +172,9 @@ class ZenohSettings:
     config_file: Path | None = None
     # With no endpoint given at all, listen on a free loopback port (printed), so that peers can connect.
     listen_when_alone: bool = True
+    # Zenoh drops a received message larger than this before Python sees it (the runtime's follows its
+    # --max-payload-bytes); None: 64 KiB. A config file that sets transport/link/rx/max_message_size wins.
+    max_message_bytes: int | None = None
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in (*ZENOH_MODES, "router"):
@@ -228,9 +231,11 @@ class ServiceSettings:
     """The live pipeline around the tracker."""
 
     # Zenoh FIFO in front of the worker thread (samples); when full, Zenoh holds the publishers back. A
-    # queued sample keeps its receive buffer (up to 64 KB, shared with its neighbours) alive: 16384 is
-    # 0.3 s of 100 drones, 34 s of one, and bounds what a backlog costs in memory (measured: 65536 queued
-    # samples of 100 overloaded drones held 700 MB).
+    # queued sample keeps its receive buffer (a 16 KiB batch shared with its neighbours, or a message up to
+    # the session's limit) alive: at most this many, and fewer where that would pin more than 128 MiB
+    # (runtime.edge.zenoh_config.queue_capacity: 8192 with the default payload limit). 8192 is 0.17 s of
+    # 100 drones, 17 s of one (measured before the budget: 65536 queued samples of 100 overloaded drones
+    # held 700 MB; 60 KB samples with --max-payload-bytes 65536 peaked at 734 MB).
     queue_capacity_messages: int = 16384
     # The worker handles at most this many samples before it runs the models of the epochs they closed ...
     max_batch_messages: int = 1024

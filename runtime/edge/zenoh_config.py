@@ -33,6 +33,23 @@ _SAFE_DEFAULTS: dict[str, Any] = {
     "transport/link/rx/max_message_size": MAX_MESSAGE_BYTES,
     "transport/link/rx/buffer_size": RX_BUFFER_BYTES,
 }
+# What the runtime's receive queue may pin, whatever arrives: a queued sample keeps its receive buffer (a
+# batch of RX_BUFFER_BYTES, or a reassembled message up to the session's message limit) alive.
+QUEUE_BUDGET_BYTES = 128 << 20
+# Room in a message for what is not its payload (key, encoding, headers).
+_MESSAGE_OVERHEAD_BYTES = 1024
+
+
+def inbound_message_bytes(max_payload_bytes: int) -> int:
+    """The runtime's Zenoh message limit: its payload limit and room for the rest, never below one receive
+    batch (a bigger message is dropped by Zenoh before it is queued: it cannot pin memory)."""
+    return max(RX_BUFFER_BYTES, max_payload_bytes + _MESSAGE_OVERHEAD_BYTES)
+
+
+def queue_capacity(wanted_messages: int, message_bytes: int) -> int:
+    """How many samples the receive queue holds within QUEUE_BUDGET_BYTES (``wanted_messages`` at most)."""
+    per_sample = max(RX_BUFFER_BYTES, message_bytes)
+    return max(64, min(wanted_messages, QUEUE_BUDGET_BYTES // per_sample))
 
 
 def free_port(host: str = LOOPBACK) -> int:
@@ -103,7 +120,10 @@ def plan_session(settings: ZenohSettings) -> SessionPlan:
         config = zenoh.Config.from_file(str(settings.config_file)) if settings.config_file else zenoh.Config()
     except zenoh.ZError as exc:
         raise QuadnetError(f"zenoh config {settings.config_file} is invalid: {exc}") from exc
-    for key, value in _SAFE_DEFAULTS.items():
+    defaults = dict(_SAFE_DEFAULTS)
+    if settings.max_message_bytes is not None:
+        defaults["transport/link/rx/max_message_size"] = settings.max_message_bytes
+    for key, value in defaults.items():
         if _lookup(values, key) is None:
             _insert(config, key, value)
     mode = settings.mode or str(values.get("mode") or "peer")
