@@ -540,3 +540,49 @@ def test_c2_squatters_cannot_lock_a_real_drone_out(sessions, flight, models) -> 
     sub.undeclare()
     assert told and "refused: this runtime serves 128 drones" in told[0].status
     assert len(told) <= 2  # rate-limited: at most one a second per id
+
+
+@pytest.mark.parametrize("ppm", [3000.0, -3000.0])
+def test_c2_an_imu_whose_clock_drifts_is_flagged(flight, models, clean, ppm: float) -> None:
+    """Campaign 2, degraded: IMU 3's clock 3000 ppm fast (or slow) against the others was averaged in, "ok",
+    until its windows had slid far enough for the agreement check. Now, once 10 s of its arrival stamps
+    show it, every epoch says so (degraded, counted); the clean flights never are (57 of 57 offline)."""
+
+    def drift(t: str, t_s: float, payload: bytes) -> list[tuple[str, bytes]] | None:
+        if t != "imu/3":
+            return None
+        raw = ImuSample.FromString(payload).sensor_time_us
+        return [(t, imu_with(payload, sensor_time_us=int(raw + t_s * ppm) % (1 << 32)))]
+
+    r = run(flight, models, drift)
+    flagged = [e for e in r.valid if "imu 3 clock drifts" in e.status]
+    assert len(flagged) >= 25 and all(e.degraded for e in flagged)
+    said = [float(e.status.split("imu 3 clock drifts ")[1].split(" ppm")[0]) for e in flagged]
+    assert all(abs(x - ppm) < 0.05 * abs(ppm) for x in said), said  # the drift it has
+    assert r.counters.imus_drifting == len(flagged) and clean.counters.imus_drifting == 0
+    assert final_error_m(r, clean) < 3.0
+
+
+def test_c2_repeated_diagnostics_are_rate_limited() -> None:
+    """The one helper for repeated lines (runtime.core.ratelimit): a burst, then a steady rate per key, and
+    the next line let through says how many were left out; as a logging filter too."""
+    import io
+    import logging
+
+    from runtime.core.ratelimit import RateLimit, route_logger
+
+    now = [0.0]
+    limit = RateLimit(per_s=1.0, burst=3, clock=lambda: now[0])
+    assert [limit.allow("a") for _ in range(10)] == [True] * 3 + [False] * 7
+    assert limit.allow("b")  # another key, its own bucket
+    now[0] = 1.0
+    assert limit.allow("a") and limit.take_suppressed("a") == 7 and not limit.allow("a")
+    out = io.StringIO()
+    handler = route_logger("quadnet.test.flood", out, "runtime: test", RateLimit(per_s=0.5, burst=2))
+    try:
+        for j in range(1000):
+            logging.getLogger("quadnet.test.flood.child").error("bad frame %d", j)
+    finally:
+        logging.getLogger("quadnet.test.flood").removeHandler(handler)
+    lines = out.getvalue().splitlines()
+    assert lines == ["runtime: test: bad frame 0", "runtime: test: bad frame 1"]

@@ -70,6 +70,7 @@ class Counters:
     streamed_epochs: int = 0  # epochs finished by the models' close graphs (most of the inference ahead)
     imus_left_out: int = 0  # (epoch, IMU) pairs where a known IMU did not contribute
     imus_disagreeing: int = 0  # of which its window disagreed with the others' (clock, rate)
+    imus_drifting: int = 0  # (epoch, IMU) pairs flagged: its clock drifts against the others' (still used)
 
     def dropped(self) -> dict[str, int]:
         return {reason: getattr(self, reason) for reason in DROP_REASONS}

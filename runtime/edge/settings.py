@@ -114,6 +114,11 @@ class TrackerSettings:
     # An IMU whose window disagrees with the other IMUs' this much (gyro, means removed, RMS over the
     # others' spread; three IMUs at least) is left out of the epoch: misaligned clock, aliased stream.
     disagreement_ratio: float = 3.0
+    # An IMU whose clock runs this fast or slow against the others' (parts per million, from the arrival
+    # stamps of its windows against the other IMUs', over at least ``drift_baseline_s``) is flagged: its
+    # windows slide off the others' by that much per second (a DOT's crystal is within ~50 ppm).
+    max_drift_ppm: float = 1000.0
+    drift_baseline_s: float = 10.0
     # GNSS (truth) is trusted for this long from the start: initial position and heading offset.
     truth_alignment_s: float = 5.0
     # No GNSS gives fixes faster than 100 Hz: a fix this close to the previous one on the IMU clock is
@@ -158,6 +163,8 @@ class TrackerSettings:
             self.clock_jump_s > 0 and 1 <= self.clock_confirm_samples <= 100 and self.max_gap_epochs >= 1
         ):
             raise QuadnetError("clock_jump_s must be > 0, clock_confirm_samples 1..100, max_gap_epochs >= 1")
+        if not (self.max_drift_ppm > 0 and self.drift_baseline_s > 0):
+            raise QuadnetError("max_drift_ppm and drift_baseline_s must be positive")
         if not self.disagreement_ratio > 1:
             raise QuadnetError(f"disagreement_ratio must be > 1, got {self.disagreement_ratio}")
 

@@ -46,6 +46,9 @@ from runtime.edge.lookahead import WindowPrefix
 from runtime.edge.ringbuffer import Span
 from runtime.edge.settings import TrackerSettings
 
+# The IMUs' clocks are checked for drift against each other every this many epochs.
+_DRIFT_EVERY = 5
+
 
 @dataclass(eq=False)
 class EpochHead:
@@ -123,6 +126,10 @@ class Tracker:
         # Configured IMU ids none of whose samples reached the tracker, that sent some since the last close
         # (every one dropped at the boundary): flagged in the epoch, as a silent IMU is.
         self._refused: set[int] = set()
+        # Per IMU: (its window end's time s, its stamp offset from the IMUs' median, ns) when its drift
+        # baseline began (runtime.edge.tracker._drifting).
+        self._drift_base: dict[int, tuple[float, float]] = {}
+        self._drift_now: dict[int, float] = {}  # the last check's verdict
         self._head: tuple[EpochHead, dict[int, WindowPrefix], Verdict] | None = None
         # The counter readings of the samples a confirmed clock jump let in with the last add_imu (a
         # recording's decoder writes the held messages then; runtime.edge.codec); None: no confirmation
@@ -330,6 +337,45 @@ class Tracker:
             else:
                 self._close_epoch()
 
+    def _drifting(
+        self, epoch: int, origin_us: int, start_s: float, end_s: float, windows: dict[int, np.ndarray]
+    ) -> dict[int, float]:
+        """The IMUs whose clock drifts against the others' (ppm, + fast), every ``_DRIFT_EVERY`` epochs
+        (flagged in between too): a sample at sensor time T of an IMU whose clock runs fast by e arrives e T
+        early, so its arrival stamp minus its sensor time (the lower envelope over the window: latency
+        jitter only adds) moves by -e per second against the IMUs' median. Needs three IMUs and a baseline
+        of ``drift_baseline_s``; an IMU's baseline starts again after a check it missed (a reboot, a gap)."""
+        if epoch % _DRIFT_EVERY:
+            return {i: ppm for i, ppm in self._drift_now.items() if i in windows}
+        envelope: dict[int, float] = {}
+        for i in windows:
+            span = self._imus[i].commit().span(origin_us, start_s, end_s)
+            if span is not None and len(span):
+                envelope[i] = float(np.min(span.stamp_ns - span.t_s * 1e9))
+        base = self._drift_base
+        if len(envelope) < 3:
+            base.clear()
+            self._drift_now = {}
+            return {}
+        median = float(np.median(list(envelope.values())))
+        for i in list(base):
+            if i not in envelope:
+                del base[i]
+        out: dict[int, float] = {}
+        s = self.settings
+        for i, lower in envelope.items():
+            offset = lower - median
+            if i not in base:
+                base[i] = (end_s, offset)
+                continue
+            t0, offset0 = base[i]
+            if end_s - t0 >= s.drift_baseline_s:
+                ppm = -(offset - offset0) / ((end_s - t0) * 1e3)
+                if abs(ppm) > s.max_drift_ppm:
+                    out[i] = ppm
+        self._drift_now = out
+        return out
+
     def _skip_to(self, epoch: int) -> None:
         """A clock jump left many epochs without data: one empty epoch that says so, then straight on."""
         k = self._epoch
@@ -387,6 +433,7 @@ class Tracker:
             windows[imu_id], stamps[imu_id], sums[imu_id], counts[imu_id], pre = got
             if pre is not None:
                 used_prefix[imu_id] = pre
+        drifting = self._drifting(k, origin, start_s, last_s, windows)
         ahead = self._head[2] if self._head is not None and self._head[0].epoch == k else None
         if ahead is None or ahead.ids != tuple(sorted(windows)):
             ahead = self._agreement.assess(windows, counts)
@@ -399,12 +446,16 @@ class Tracker:
         self.counters.epochs += 1
         self.counters.imus_left_out += len(silent) + len(gaps) + len(disagree) + len(refused)
         self.counters.imus_disagreeing += len(disagree)
+        self.counters.imus_drifting += len(drifting)
         problems = [f"imu {','.join(map(str, silent))} silent"] if silent else []
         if gaps:
             problems.append(f"imu {','.join(map(str, gaps))} gap")
         problems += [f"imu {i} left out: {why}" for i, why in sorted(disagree.items())]
         if refused:
             problems.append(f"imu {','.join(map(str, refused))} dropped: every sample invalid")
+        problems += [
+            f"imu {i} clock drifts {ppm:+.0f} ppm against the others" for i, ppm in sorted(drifting.items())
+        ]
         window_end_ns = max((stamps[i] for i in windows), default=0)
         ids = tuple(sorted(windows))
         x = to_model_input(model_rows([windows[i] for i in ids], self.settings.mode)) if ids else None
@@ -430,6 +481,6 @@ class Tracker:
                 yaw=sums,
                 ahrs_samples=ahrs,
                 problems=problems,
-                degraded=len(ids) < len(self._imus) or bool(refused),
+                degraded=len(ids) < len(self._imus) or bool(refused) or bool(drifting),
             )
         )
