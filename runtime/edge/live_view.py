@@ -46,6 +46,7 @@ class LiveView:
         self._foxglove = foxglove
         self.settings = settings
         self._log_handler = route_logger(SDK_LOGGER, sys.stderr, "runtime: foxglove", SDK_LINES)
+        self._suppressed_before = SDK_LINES.suppressed_total
         self._context = foxglove.Context()  # this run's channels only (several runtimes in one process)
         try:
             self._server = foxglove.start_server(
@@ -117,3 +118,6 @@ class LiveView:
         logger = logging.getLogger(SDK_LOGGER)
         logger.removeHandler(self._log_handler)
         logger.propagate = True
+        left_out = SDK_LINES.suppressed_total - self._suppressed_before
+        if left_out:
+            print(f"runtime: foxglove: {left_out} more of its lines not shown", file=sys.stderr)
