@@ -129,8 +129,9 @@ def run_pipeline(mode: str, tmp: Path, record: bool, intruder: bool) -> Pipeline
                 )
             replay = Proc(["replay", str(flight), "--max", "--connect", endpoint(runtime_port)])
             assert replay.wait(60) == 0, replay.output()
-            for other in others:
-                assert other.wait(60) == 0, other.output()
+            for other in others:  # nobody subscribes to the intruder's keys: it says so, exit 1
+                assert other.wait(60) == 1, other.output()
+                assert other.stderr[-1].endswith("nothing delivered"), other.output()
             received = positions.wait_count(n_expected, idle_s=0.3)
             rt.signal(signal.SIGINT)
             assert rt.wait(10) == 0, rt.output()
@@ -376,7 +377,7 @@ def test_clean_shutdown_within_2_s_with_a_complete_recording(sig: int, tmp_path:
             rt.kill()
             if replay is not None:
                 replay.signal(signal.SIGTERM)
-                assert replay.wait(10) == 0, replay.output()  # the replay, too, stops cleanly
+                assert replay.wait(10) == 143, replay.output()  # the replay, too, stops cleanly: unfinished
                 replay.kill()
     assert rc == 0 and elapsed < 2.0, (rc, elapsed, rt.output())
     assert any(f"stopped by {signal.Signals(sig).name}" in line for line in rt.stderr)

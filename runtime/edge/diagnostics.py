@@ -37,6 +37,7 @@ DROP_REASONS = (
     "duplicate",
     "out_of_order",
     "clock_jump",
+    "truth_excess",
 )
 # An epoch's latency, stage by stage: last sample's publish -> its window closed (Zenoh in, decoding the
 # batch up to it, the windows) -> the rest of the batch -> models -> heading and dead reckoning -> encoded
@@ -58,6 +59,9 @@ class Counters:
     duplicate: int = 0
     out_of_order: int = 0
     clock_jump: int = 0  # samples of a clock jump that the IMU's next samples did not confirm
+    # fixes past what a GNSS gives: closer than min_truth_interval_s on the IMU clock, or past the
+    # max_pending_truth held before the first IMU sample (the oldest go)
+    truth_excess: int = 0
     clock_rebased: int = 0  # confirmed jumps that re-based an IMU onto the others' clock
     epochs_skipped: int = 0  # epochs a clock jump left without data, skipped at once
     epochs: int = 0  # closed epochs, with or without an estimate
@@ -66,6 +70,7 @@ class Counters:
     streamed_epochs: int = 0  # epochs finished by the models' close graphs (most of the inference ahead)
     imus_left_out: int = 0  # (epoch, IMU) pairs where a known IMU did not contribute
     imus_disagreeing: int = 0  # of which its window disagreed with the others' (clock, rate)
+    imus_drifting: int = 0  # (epoch, IMU) pairs flagged: its clock drifts against the others' (still used)
 
     def dropped(self) -> dict[str, int]:
         return {reason: getattr(self, reason) for reason in DROP_REASONS}
@@ -146,6 +151,18 @@ def stages_line(rec: Mapping[str, Any]) -> str | None:
         return None
     parts = " ".join(f"{name}={value:.3f}" for name, value in stages.items())
     return f"runtime: latency stages p50 ms: {parts} batches={rec['batches']}"
+
+
+def check_record_path(path: Path) -> None:
+    """Before anything runs: the record can go there (else the run would fail only at its end)."""
+    path = Path(path)
+    if path.is_dir():
+        raise QuadnetError(f"--diagnostics {path} is a directory; give a file name, e.g. {path / 'run.json'}")
+    parent = path.resolve().parent
+    if not parent.is_dir():
+        raise QuadnetError(f"--diagnostics {path}: {parent} is not a directory")
+    if not os.access(parent, os.W_OK):
+        raise QuadnetError(f"--diagnostics {path}: cannot write in {parent}")
 
 
 def write_record(path: Path, rec: Mapping[str, Any]) -> None:

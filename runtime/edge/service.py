@@ -15,11 +15,11 @@ one over loopback (the README's first command), and the run ends with the summar
 
 from __future__ import annotations
 
+import json
 import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, replace
-from pathlib import Path
 from typing import TextIO
 
 from runtime.core.errors import QuadnetError
@@ -40,7 +40,8 @@ from runtime.edge.settings import DEFAULTS, RunSettings, TrackerSettings, ZenohS
 from runtime.edge.taps import Taps, contract_topics, viewer_topics
 from runtime.edge.transport import LOOPBACK, Inbound, SessionPlan, connected_to, open_session, plan_session
 from runtime.edge.worker import FLUSH, STOP, TICK, Worker
-from runtime.flightlog import read_flight, read_flight_meta
+from runtime.edge.zenoh_config import inbound_message_bytes, queue_capacity
+from runtime.flightlog import check_recording_path, read_flight, read_flight_meta
 
 TICK_PERIOD_S = 0.5
 # A drone pattern's wake-up key takes this for its '*' (``select_drones``).
@@ -93,17 +94,12 @@ def _replay_peer(plan: SessionPlan) -> ZenohSettings:
     return ZenohSettings(mode="peer", connect=targets, listen_when_alone=False)
 
 
-def check_record_path(record: Path, replay: Path | None) -> None:
-    """Before anything runs: a recording goes to a new or replaceable file, never onto its own input."""
-    if record.is_dir():
-        raise QuadnetError(f"--record {record} is a directory; give a file name, e.g. {record / 'run.mcap'}")
-    if replay is not None and record.exists() and replay.exists() and record.samefile(replay):
-        raise QuadnetError(
-            f"--record {record} would overwrite the log being replayed; record to another file"
-        )
-    parent = record.resolve().parent
-    if parent.exists() and not parent.is_dir():
-        raise QuadnetError(f"--record {record}: {parent} is not a directory")
+def _message_limit(plan: SessionPlan) -> int:
+    """The session's message limit as Zenoh has it (a config file may have set its own)."""
+    try:
+        return int(json.loads(plan.config.get_json("transport/link/rx/max_message_size")))
+    except (ValueError, TypeError):
+        return inbound_message_bytes(1 << 20)
 
 
 def _tracker_settings(run: RunSettings, meta: dict, fleet_mode: bool) -> TrackerSettings:
@@ -125,7 +121,9 @@ def run_service(run: RunSettings, out: TextIO = sys.stdout, err: TextIO = sys.st
             "--replay, --record and --foxglove serve one drone: give --drone ID, not '*' or a pattern"
         )
     if run.record is not None:
-        check_record_path(run.record, run.replay)
+        check_recording_path(run.record, source=run.replay)
+    if run.diagnostics is not None:
+        diagnostics.check_record_path(run.diagnostics)
     meta = read_flight_meta(run.replay) if run.replay else {}
     trajectory = run.trajectory or (trajectory_of(meta) if run.replay else None)
     # Models first: a bad models directory fails before any Zenoh session or subscription exists.
@@ -133,7 +131,8 @@ def run_service(run: RunSettings, out: TextIO = sys.stdout, err: TextIO = sys.st
         run.models_dir, trajectory, run.precision, run.service.onnx_threads, run.streaming, run.model
     )
     tracker_settings = _tracker_settings(run, meta, fleet_mode)
-    plan = plan_session(run.zenoh)
+    message_bytes = inbound_message_bytes(run.limits.max_payload_bytes)
+    plan = plan_session(replace(run.zenoh, max_message_bytes=message_bytes))
     replay_zenoh = _replay_peer(plan) if run.replay else None
     stop = threading.Event()
     with stop_on_signals(stop) as caught, long_lived_heap():
@@ -230,7 +229,8 @@ def _serve(
         fleet.routes[drones.wake] = (Kind.WAKE, None, None)  # a pattern's wake key is not the fleet's
         # One subscriber for every input: Zenoh keeps the publish order within a subscriber, not across two,
         # and the truth messages are placed on the IMU clock by their order among the samples.
-        inbound = Inbound(session, drones.key, drones.wake, run.service.queue_capacity_messages)
+        capacity = queue_capacity(run.service.queue_capacity_messages, _message_limit(plan))
+        inbound = Inbound(session, drones.key, drones.wake, capacity)
         printer = None if run.quiet else EpochPrinter(out, tag_drone=fleet.pattern == ANY_DRONE)
         worker = Worker(
             inbound, fleet, taps, printer, keep_estimates=run.replay is not None, settings=run.service
