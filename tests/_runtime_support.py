@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
 import re
@@ -61,6 +62,8 @@ class Proc:
             os.close(fd)
             os.unlink(name)
             self.diagnostics_path = Path(name)
+            # Removed when the test session ends, so that runs leave nothing in the temp folder.
+            atexit.register(self.diagnostics_path.unlink, missing_ok=True)
             self.args += ["--diagnostics", name]
         self.proc = subprocess.Popen(
             [sys.executable, "-u", "-m", "runtime.cli", *self.args],
