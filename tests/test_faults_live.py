@@ -19,7 +19,8 @@ from runtime.edge.transport import free_port, open_session, plan_session
 from runtime.flightlog import FlightLogWriter, iter_messages, message_counts, read_flight_meta
 
 DRONE = "drone1"
-# What the runtime may hold whatever arrives (README "Failure behaviour"); measured here: 212 MB at peak.
+# What the runtime may hold whatever arrives at the default limits (README "Failure behaviour"); measured
+# with `python -m runtime.bench.memory`: 200 MB at peak.
 RSS_BOUND_MB = 300
 
 
@@ -127,6 +128,21 @@ def test_floods_of_oversized_payloads_and_foreign_drone_ids_keep_memory_bounded(
     assert rss < RSS_BOUND_MB, f"peak RSS {rss:.0f} MB"
 
 
+def test_c2_bug3_a_flood_of_valid_fixes_before_any_imu_sample_keeps_memory_bounded(tmp_path: Path) -> None:
+    """Campaign 2, bug 3, through the memory benchmark's entry point (`python -m runtime.bench.memory`):
+    valid truth fixes on a drone that has sent no IMU sample were all kept (1.8 M in 20 s: 130 -> 657 MB;
+    600 MB measured here before). Now 256 are held, the rest counted, and the peak stays bounded."""
+    import json
+
+    from runtime.bench import memory
+
+    out = tmp_path / "memory.json"
+    assert memory.main(["--models", str(need_models()), "--quick", "--only", "truth", "--out", str(out)]) == 0
+    (r,) = json.loads(out.read_text())
+    assert r["truth_samples"] == 256 and r["truth_excess"] + 256 == r["received"] > 100_000, r
+    assert r["peak_rss_mb"] < RSS_BOUND_MB, r
+
+
 def test_silent_sensors_get_a_status_every_second() -> None:
     """Bug 10: all IMUs silent for 3 s: the drone's status topic says so each second, and the epochs that
     closed without an IMU say why."""
@@ -151,6 +167,32 @@ def test_silent_sensors_get_a_status_every_second() -> None:
     assert len(silent) >= 2, [m.status for m in statuses]
     assert all(m.drone_id == DRONE and m.silent_s >= 0.9 for m in silent)
     assert silent[-1].imu_samples > 0 and "malformed" in silent[-1].dropped
+
+
+def test_c2_a_drone_whose_every_message_is_dropped_gets_a_status_every_second() -> None:
+    """Campaign 2, degraded: a drone whose messages all fail the boundary (here: not protobuf) closed no
+    epoch and, since messages kept arriving, never got the "no input" status either: it looked alive.
+    Now it gets a status each second that says its messages arrive and are all dropped."""
+    port = free_port()
+    rt = runtime(port)
+    statuses: list[DroneStatus] = []
+    try:
+        with connect(port) as s:
+            sub = s.declare_subscriber(
+                key(DRONE, "status"),
+                lambda smp: statuses.append(DroneStatus.FromString(smp.payload.to_bytes())),
+            )
+            wait_matching(s, key(DRONE, "imu/1"))
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and len(statuses) < 2:
+                put(s, key(DRONE, "imu/1"), b"\xff" * 40)
+                time.sleep(0.01)
+            sub.undeclare()
+    finally:
+        stop(rt)
+    dropped = [m for m in statuses if "no usable sample for" in m.status]
+    assert len(dropped) >= 2, [m.status for m in statuses]
+    assert dropped[-1].dropped["malformed"] > 50 and dropped[-1].silent_s < 0.5
 
 
 def log_with(path: Path, imu_message: object, truth: bool) -> Path:
@@ -192,7 +234,52 @@ def test_bad_user_input_is_one_line_and_overwrites_nothing(tmp_path: Path) -> No
     copy.write_bytes(log.read_bytes())
     one_error_line(Proc(["--models", models, "--replay", str(copy), "--record", str(copy)]), "overwrite")
     assert copy.read_bytes() == log.read_bytes()
+    # Campaign 2: --diagnostics onto a directory failed only at the end of the run.
+    one_error_line(
+        Proc(["--models", models, "--replay", str(log), "--max", "--diagnostics", str(tmp_path / "dir")]),
+        "--diagnostics",
+    )
     assert not list(tmp_path.glob("*.partial"))
+
+
+def test_c2_bug2_an_unfinished_recording_is_never_overwritten(tmp_path: Path) -> None:
+    """Campaign 2, bug 2: `--record NAME` truncated an existing NAME.partial at start (a crashed flight's
+    recording destroyed by restarting the same command), and `--replay run.mcap.partial --record run.mcap`
+    deleted its own input. Now both are one error line that says how to recover it, the file untouched."""
+    models = str(need_models())
+    log = need_flight(HORIZONTAL_04)
+    left = tmp_path / "run.mcap.partial"
+    left.write_bytes(log.read_bytes()[:50_000])  # what a killed recording leaves: chunks, no footer
+    before = left.read_bytes()
+    again = ["--models", models, "--replay", str(log), "--max", "--record", str(tmp_path / "run.mcap")]
+    one_error_line(Proc(again), f"runtime recover {left}")
+    own_input = ["--models", models, "--replay", str(left), "--max", "--record", str(tmp_path / "run.mcap")]
+    one_error_line(Proc(own_input), "overwrite the log being replayed")
+    assert left.read_bytes() == before and not (tmp_path / "run.mcap").exists()
+
+
+def test_c2_a_replay_says_what_it_could_not_deliver_and_a_stopped_one_is_not_done() -> None:
+    """Campaign 2: `runtime replay` printed "done" and exited 0 with nobody to deliver to, and SIGTERM on an
+    unfinished replay exited 0. Now its last line counts what no subscriber matched, a replay that
+    delivered nothing exits 1, and one stopped by SIGTERM (or SIGINT) before its end exits 143 (130)."""
+    log = str(need_flight(HORIZONTAL_04))
+    nobody = Proc(["replay", log, "--max", "--wait-s", "0.2", "--listen", endpoint(free_port())])
+    assert nobody.wait(60) == 1, nobody.output()
+    assert "not delivered: 19603 with no matching subscriber" in nobody.stderr[-1], nobody.stderr
+    assert nobody.stderr[-1].endswith("nothing delivered")
+    port = free_port()
+    listening = plan_session(ZenohSettings(listen=(endpoint(port),)))
+    with open_session(listening) as s:  # a subscriber: delivered, until the replay is stopped half way
+        got: list[int] = []
+        sub = s.declare_subscriber("quadnet/**", lambda _sample: got.append(1))
+        unfinished = Proc(["replay", log, "--connect", endpoint(port)])
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and len(got) < 1000:
+            time.sleep(0.05)
+        unfinished.signal(signal.SIGTERM)
+        assert unfinished.wait(10) == 143, unfinished.output()
+        sub.undeclare()
+    assert unfinished.stderr[-1].startswith("replay: stopped: ") and "every one" in unfinished.stderr[-1]
 
 
 def test_a_replay_without_truth_and_with_a_zenoh_config_file_still_summarises(tmp_path: Path) -> None:

@@ -8,6 +8,7 @@ import re
 import shutil
 import signal
 import subprocess
+import sys
 import threading
 import time
 from collections import defaultdict
@@ -135,6 +136,14 @@ def test_two_runtimes_share_four_drones_behind_a_router_across_its_restart() -> 
             assert replay.wait(60) == 0, replay.output()
             time.sleep(0.5)
             got = monitor.snapshot()
+        # What the replay published while no router was up reached nobody, and its last line says so
+        # (campaign 2: it said "done" and nothing of the 2,408 samples lost across an outage).
+        last = replay.stderr[-1]
+        done = re.search(
+            r"replay: done: (\d+) messages .* not delivered: (\d+) with no matching subscriber", last
+        )
+        assert done, replay.output()
+        published, unmatched = int(done[1]), int(done[2])
         for rt in runtimes.values():
             rt.signal(signal.SIGTERM)
             assert rt.wait(10) == 0, rt.output()
@@ -163,6 +172,61 @@ def test_two_runtimes_share_four_drones_behind_a_router_across_its_restart() -> 
         counters = counters_of(runtimes[pattern])
         assert counters["estimates"] == sum(len(e) for e in drones.values())
         assert counters["drones"] == 2 and counters["duplicate"] == 0
+    received_inputs = sum(counters_of(rt)["received"] for rt in runtimes.values())
+    print(
+        f"replay: {published} published, {unmatched} with no subscriber, runtimes received {received_inputs}"
+    )
+    # At 4x, 0.1-0.6 s of outage is 4 drones x 480 samples/s x 4 x that; the samples in flight when the link
+    # dropped are lost uncounted (they had a subscriber when they were put).
+    assert unmatched > 100 and received_inputs <= published - unmatched
+
+
+SLOW_SUBSCRIBER = """
+import sys, time
+from runtime.edge.settings import ZenohSettings
+from runtime.edge.transport import open_session, plan_session
+with open_session(plan_session(ZenohSettings(mode="client", connect=(sys.argv[1],)))) as s:
+    got = []
+    sub = s.declare_subscriber("quadnet/**", lambda smp: (got.append(1), time.sleep(0.05)))
+    print("subscribed", flush=True)
+    while True:
+        time.sleep(1)
+"""
+
+
+def test_c2_the_router_exits_within_2_s_under_load() -> None:
+    """Campaign 2: under load the router took 4.6-4.75 s to exit (2 s promised): a link blocked toward a
+    stalled subscriber (congestion control BLOCK) holds Zenoh's close up. Now a close that has not finished
+    within 1.5 s is cut, and says so."""
+    flight = need_flight(HORIZONTAL_04)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    rtr = router(endpoint)
+    procs = [rtr]
+    try:
+        rtr.wait_for(rf"router: listening on {re.escape(endpoint)}")
+        slow = subprocess.Popen(
+            [sys.executable, "-c", SLOW_SUBSCRIBER, endpoint], cwd=ROOT, stdout=subprocess.PIPE, text=True
+        )
+        try:
+            assert slow.stdout is not None and slow.stdout.readline().strip() == "subscribed"
+            config = ["--zenoh-config", str(CONFIGS / "client.json5"), "--connect", endpoint]
+            drones = [a for d in ("a", "b", "c", "d") for a in ("--drone", d)]
+            replay = Proc(["replay", str(flight), "--max", *drones, *config])
+            procs.append(replay)
+            time.sleep(4)  # the slow subscriber's link full: the router's sending to it blocks
+            assert replay.proc.poll() is None  # held back by the stalled subscriber
+            t0 = time.monotonic()
+            rtr.signal(signal.SIGTERM)
+            rc = rtr.wait(15)
+            elapsed = time.monotonic() - t0
+        finally:
+            slow.kill()
+            slow.wait(5)
+    finally:
+        for p in procs:
+            p.kill()
+    assert rc == 0 and elapsed < 2.0, (rc, elapsed, rtr.output())
+    assert rtr.stderr[-1].startswith("router: stopped by SIGTERM"), rtr.output()
 
 
 def make_certs(out: Path) -> Path:
@@ -228,6 +292,16 @@ def test_mutual_tls_and_access_control_with_the_shipped_configs(tmp_path: Path) 
             for _ in range(5):  # a runtime's certificate: its IMU samples are dropped, its estimates pass
                 rogue.put("quadnet/rogue/imu/1", b"x")
                 rogue.put("quadnet/rogue/position", b"x")
+                rogue.put("quadnet/rogue/status", b"x")
+                rogue.put("quadnet/rogue/bridge/status", b"x")
+            # What a bridge puts besides its samples: its status (campaign 2: the shipped access control
+            # dropped every bridge/status, its put rule listing imu and truth only).
+            with tls_session(tmp_path, "publisher-tls.json5", endpoint) as bridge:
+                time.sleep(0.3)
+                for _ in range(5):
+                    bridge.put("quadnet/drone1/bridge/status", b"x")
+                    bridge.put("quadnet/drone1/position", b"x")  # not a publisher's to put
+                time.sleep(0.3)
             config = ["--zenoh-config", str(CONFIGS / "publisher-tls.json5"), "--connect", endpoint]
             replay = Proc(["replay", str(flight), "--max", *config], cwd=tmp_path)
             procs.append(replay)
@@ -252,5 +326,7 @@ def test_mutual_tls_and_access_control_with_the_shipped_configs(tmp_path: Path) 
         for p in procs:
             p.kill()
     assert inputs(got) == published > 19_000  # every sample and truth message of the flight, through mTLS
-    assert got["quadnet/drone1/position"] == counters_of(rt)["estimates"] >= 39
-    assert got["quadnet/rogue/position"] == 5 and got.get("quadnet/rogue/imu/1", 0) == 0, dict(got)
+    assert got["quadnet/drone1/position"] == counters_of(rt)["estimates"] >= 39  # not the bridge's 5
+    assert got["quadnet/rogue/position"] == got["quadnet/rogue/status"] == 5, dict(got)
+    assert got.get("quadnet/rogue/imu/1", 0) == got.get("quadnet/rogue/bridge/status", 0) == 0, dict(got)
+    assert got["quadnet/drone1/bridge/status"] == 5, dict(got)

@@ -190,6 +190,16 @@ class TrackerSettings:
     # An IMU whose window disagrees with the other IMUs' this much (gyro, means removed, RMS over the
     # others' spread; three IMUs at least) is left out of the epoch: misaligned clock, aliased stream.
     disagreement_ratio: float = 3.0
+    # An IMU whose clock runs this fast or slow against the others' (parts per million, from the arrival
+    # stamps of its windows against the other IMUs', over at least ``drift_baseline_s``) is flagged: its
+    # windows slide off the others' by that much per second (a DOT's crystal is within ~50 ppm).
+    max_drift_ppm: float = 1000.0
+    drift_baseline_s: float = 10.0
+    # No GNSS gives fixes faster than 100 Hz: a fix this close to the previous one on the IMU clock is
+    # dropped (``truth_excess``), and so is the oldest of the fixes held for the first IMU sample past
+    # this many (what bounds the memory a flood of valid fixes can take).
+    min_truth_interval_s: float = 0.01
+    max_pending_truth: int = 256
     # Positive: an event at truth time tau appears at IMU time tau + offset (the flight log's metadata).
     imu_to_truth_offset_s: float = 0.0
     # Per-IMU ring buffer size; 512 samples hold 4.3 s at 120 Hz (a window, its neighbours and the silence
@@ -219,12 +229,16 @@ class TrackerSettings:
             raise QuadnetError(
                 f"imu_to_truth_offset_s must be within +-10 s, got {self.imu_to_truth_offset_s}"
             )
+        if not (0 <= self.min_truth_interval_s <= 1 and 1 <= self.max_pending_truth <= 100_000):
+            raise QuadnetError("min_truth_interval_s must be within 0..1 s and max_pending_truth 1..100000")
         if self.ring_capacity_samples < 256:
             raise QuadnetError(f"ring_capacity_samples must be >= 256, got {self.ring_capacity_samples}")
         if not (
             self.clock_jump_s > 0 and 1 <= self.clock_confirm_samples <= 100 and self.max_gap_epochs >= 1
         ):
             raise QuadnetError("clock_jump_s must be > 0, clock_confirm_samples 1..100, max_gap_epochs >= 1")
+        if not (self.max_drift_ppm > 0 and self.drift_baseline_s > 0):
+            raise QuadnetError("max_drift_ppm and drift_baseline_s must be positive")
         if not self.disagreement_ratio > 1:
             raise QuadnetError(f"disagreement_ratio must be > 1, got {self.disagreement_ratio}")
 
@@ -239,6 +253,9 @@ class ZenohSettings:
     config_file: Path | None = None
     # With no endpoint given at all, listen on a free loopback port (printed), so that peers can connect.
     listen_when_alone: bool = True
+    # Zenoh drops a received message larger than this before Python sees it (the runtime's follows its
+    # --max-payload-bytes); None: 64 KiB. A config file that sets transport/link/rx/max_message_size wins.
+    max_message_bytes: int | None = None
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in (*ZENOH_MODES, "router"):
@@ -298,9 +315,11 @@ class ServiceSettings:
     """The live pipeline around the tracker."""
 
     # Zenoh FIFO in front of the worker thread (samples); when full, Zenoh holds the publishers back. A
-    # queued sample keeps its receive buffer (up to 64 KB, shared with its neighbours) alive: 16384 is
-    # 0.3 s of 100 drones, 34 s of one, and bounds what a backlog costs in memory (measured: 65536 queued
-    # samples of 100 overloaded drones held 700 MB).
+    # queued sample keeps its receive buffer (a 16 KiB batch shared with its neighbours, or a message up to
+    # the session's limit) alive: at most this many, and fewer where that would pin more than 128 MiB
+    # (runtime.edge.zenoh_config.queue_capacity: 8192 with the default payload limit). 8192 is 0.17 s of
+    # 100 drones, 17 s of one (measured before the budget: 65536 queued samples of 100 overloaded drones
+    # held 700 MB; 60 KB samples with --max-payload-bytes 65536 peaked at 734 MB).
     queue_capacity_messages: int = 16384
     # The worker handles at most this many samples before it runs the models of the epochs they closed ...
     max_batch_messages: int = 1024

@@ -28,6 +28,7 @@ Inputs the tracker cannot use are dropped and counted by reason in ``Counters``;
 
 from __future__ import annotations
 
+import collections
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -44,6 +45,9 @@ from runtime.edge.imu_state import STAGE_LIMIT, ImuState
 from runtime.edge.lookahead import WindowPrefix
 from runtime.edge.ringbuffer import Span
 from runtime.edge.settings import TrackerSettings
+
+# The IMUs' clocks are checked for drift against each other every this many epochs.
+_DRIFT_EVERY = 5
 
 
 @dataclass(eq=False)
@@ -114,15 +118,41 @@ class Tracker:
         self._agreement = Agreement(settings.disagreement_ratio)
         self._catch_up_s = max(4.0 / spec.sample_rate_hz, 0.05)
         self._leader_t_s = -math.inf  # the latest sample time of any IMU: epochs may close past it
-        # Fixes before the first IMU sample: (north, east, down, sensor_time_us or None).
-        self._pending_truth: list[tuple[float, float, float, int | None, float, float]] = []
+        # Fixes before the first IMU sample: (north, east, down, sensor_time_us or None, horizontal and
+        # vertical sigma), the latest ``max_pending_truth``.
+        self._pending_truth: collections.deque[tuple[float, float, float, int | None, float, float]] = (
+            collections.deque()
+        )
+        self._last_truth_us: int | None = None  # the last fix's sensor_time_us (unwrapped), if it had one
+        self._min_truth_us = round(settings.min_truth_interval_s * 1e6)
+        # Configured IMU ids none of whose samples reached the tracker, that sent some since the last close
+        # (every one dropped at the boundary): flagged in the epoch, as a silent IMU is.
+        self._refused: set[int] = set()
+        # Per IMU: (its window end's time s, its stamp offset from the IMUs' median, ns) when its drift
+        # baseline began (runtime.edge.tracker._drifting).
+        self._drift_base: dict[int, tuple[float, float]] = {}
+        self._drift_now: dict[int, float] = {}  # the last check's verdict
         self._head: tuple[EpochHead, dict[int, WindowPrefix], Verdict] | None = None
+        # The counter readings of the samples a confirmed clock jump let in with the last add_imu (a
+        # recording's decoder writes the held messages then; runtime.edge.codec); None: no confirmation
+        # since its reader last reset it.
+        self.confirmed_raw_us: list[int] | None = None
         self._advance(0)
 
     @property
     def held_samples(self) -> int:
         """Samples held for a clock jump's confirmation (neither used nor dropped yet)."""
         return self._clocks.held
+
+    def refused(self, imu_id: int) -> None:
+        """A sample on ``imu_id``'s key was dropped before it reached ``add_imu`` (the decoder says)."""
+        if imu_id not in self._imus and 1 <= imu_id <= self.settings.max_imus:
+            self._refused.add(imu_id)
+
+    def held_of(self, imu_id: int) -> int:
+        """The IMU's samples held for a clock jump's confirmation."""
+        imu = self._imus.get(imu_id)
+        return len(imu.clock.held) if imu is not None and imu.clock is not None else 0
 
     @property
     def next_epoch(self) -> int:
@@ -173,7 +203,9 @@ class Tracker:
             self._use(imu, t_us, stamp_ns, values)
             return True
         if t_us == CONFIRMED:  # a held clock jump: its samples, this one the last
-            for _raw, t, stamp, vals in self._clocks.take_confirmed():
+            confirmed = self._clocks.take_confirmed()
+            self.confirmed_raw_us = [raw for raw, _t, _stamp, _vals in confirmed]
+            for _raw, t, stamp, vals in confirmed:
                 self._use(imu, t, stamp, vals)
             return True
         return False
@@ -199,7 +231,7 @@ class Tracker:
         if t_s > self._leader_t_s:
             self._leader_t_s = t_s
             if self._pending_truth:
-                pending, self._pending_truth = self._pending_truth, []
+                pending, self._pending_truth = self._pending_truth, collections.deque()
                 for fix in pending:
                     self._place_truth(*fix)
         if self._leader_t_s >= self._last_grid_s:
@@ -226,10 +258,24 @@ class Tracker:
         IMU-to-truth offset applied) the fix is placed there. Without, it is placed at the IMUs' clock when
         it arrived, plus the configured offset: a replay publishes in log-time order and Zenoh keeps that
         order within one subscriber, so that is the fix's own time to within one IMU sample, live, at any
-        replay speed, and offline."""
-        self.counters.truth_samples += 1
+        replay speed, and offline. A fix closer than ``min_truth_interval_s`` to the previous one (by
+        their ``sensor_time_us``) is no GNSS's: dropped (``truth_excess``)."""
+        counters = self.counters
+        if sensor_time_us is not None:
+            last = self._last_truth_us
+            t_us = sensor_time_us if last is None else nearest_branch_us(sensor_time_us, last)
+            if last is not None and abs(t_us - last) < self._min_truth_us:
+                counters.truth_excess += 1
+                return False
+            self._last_truth_us = t_us
+        counters.truth_samples += 1
         if self._clocks.origin_us is None:  # placed when the first IMU sample gives the clock
-            self._pending_truth.append((north_m, east_m, down_m, sensor_time_us, sigma_h_m, sigma_v_m))
+            pending = self._pending_truth
+            if len(pending) >= self.settings.max_pending_truth:
+                pending.popleft()  # the oldest: no longer counted as used
+                counters.truth_samples -= 1
+                counters.truth_excess += 1
+            pending.append((north_m, east_m, down_m, sensor_time_us, sigma_h_m, sigma_v_m))
         else:
             self._place_truth(north_m, east_m, down_m, sensor_time_us, sigma_h_m, sigma_v_m)
         return True
@@ -307,6 +353,45 @@ class Tracker:
             else:
                 self._close_epoch()
 
+    def _drifting(
+        self, epoch: int, origin_us: int, start_s: float, end_s: float, windows: dict[int, np.ndarray]
+    ) -> dict[int, float]:
+        """The IMUs whose clock drifts against the others' (ppm, + fast), every ``_DRIFT_EVERY`` epochs
+        (flagged in between too): a sample at sensor time T of an IMU whose clock runs fast by e arrives e T
+        early, so its arrival stamp minus its sensor time (the lower envelope over the window: latency
+        jitter only adds) moves by -e per second against the IMUs' median. Needs three IMUs and a baseline
+        of ``drift_baseline_s``; an IMU's baseline starts again after a check it missed (a reboot, a gap)."""
+        if epoch % _DRIFT_EVERY:
+            return {i: ppm for i, ppm in self._drift_now.items() if i in windows}
+        envelope: dict[int, float] = {}
+        for i in windows:
+            span = self._imus[i].commit().span(origin_us, start_s, end_s)
+            if span is not None and len(span):
+                envelope[i] = float(np.min(span.stamp_ns - span.t_s * 1e9))
+        base = self._drift_base
+        if len(envelope) < 3:
+            base.clear()
+            self._drift_now = {}
+            return {}
+        median = float(np.median(list(envelope.values())))
+        for i in list(base):
+            if i not in envelope:
+                del base[i]
+        out: dict[int, float] = {}
+        s = self.settings
+        for i, lower in envelope.items():
+            offset = lower - median
+            if i not in base:
+                base[i] = (end_s, offset)
+                continue
+            t0, offset0 = base[i]
+            if end_s - t0 >= s.drift_baseline_s:
+                ppm = -(offset - offset0) / ((end_s - t0) * 1e3)
+                if abs(ppm) > s.max_drift_ppm:
+                    out[i] = ppm
+        self._drift_now = out
+        return out
+
     def _skip_to(self, epoch: int) -> None:
         """A clock jump left many epochs without data: one empty epoch that says so, then straight on."""
         k = self._epoch
@@ -364,20 +449,29 @@ class Tracker:
             windows[imu_id], stamps[imu_id], sums[imu_id], counts[imu_id], pre = got
             if pre is not None:
                 used_prefix[imu_id] = pre
+        drifting = self._drifting(k, origin, start_s, last_s, windows)
         ahead = self._head[2] if self._head is not None and self._head[0].epoch == k else None
         if ahead is None or ahead.ids != tuple(sorted(windows)):
             ahead = self._agreement.assess(windows, counts)
         disagree = self._agreement.accept(ahead)
         for imu_id in disagree:
             del windows[imu_id]
+        refused = sorted(i for i in self._refused if i not in self._imus)
+        self._refused = set()
         self._advance(k + 1)
         self.counters.epochs += 1
-        self.counters.imus_left_out += len(silent) + len(gaps) + len(disagree)
+        self.counters.imus_left_out += len(silent) + len(gaps) + len(disagree) + len(refused)
         self.counters.imus_disagreeing += len(disagree)
+        self.counters.imus_drifting += len(drifting)
         problems = [f"imu {','.join(map(str, silent))} silent"] if silent else []
         if gaps:
             problems.append(f"imu {','.join(map(str, gaps))} gap")
         problems += [f"imu {i} left out: {why}" for i, why in sorted(disagree.items())]
+        if refused:
+            problems.append(f"imu {','.join(map(str, refused))} dropped: every sample invalid")
+        problems += [
+            f"imu {i} clock drifts {ppm:+.0f} ppm against the others" for i, ppm in sorted(drifting.items())
+        ]
         window_end_ns = max((stamps[i] for i in windows), default=0)
         ids = tuple(sorted(windows))
         x = to_model_input(model_rows([windows[i] for i in ids], self.settings.mode)) if ids else None
@@ -403,6 +497,6 @@ class Tracker:
                 yaw=sums,
                 ahrs_samples=ahrs,
                 problems=problems,
-                degraded=len(ids) < len(self._imus),
+                degraded=len(ids) < len(self._imus) or bool(refused) or bool(drifting),
             )
         )
