@@ -168,10 +168,11 @@ def group_figures(rows: list[dict]) -> dict[str, Any]:
     }
 
 
-def _verdict(value: float | None, limit: float) -> str:
+def _verdict(value: float | None, limit: float, unit: str = "") -> str:
+    """ "met", or "missed by 2.4 points" (``unit``: " points", " m")."""
     if value is None or not np.isfinite(value):
         return "–"
-    return "met" if value <= limit else f"missed by {value - limit:.1f}"
+    return "met" if value <= limit else f"missed by {value - limit:.1f}{unit}"
 
 
 def _within_verdict(within: list[float]) -> str:
@@ -217,10 +218,10 @@ def test_section(tests: dict[str, dict[str, Any]], figures: list[Path]) -> list[
         lines.append(
             f"- {r['flight']}: final planar error {_f(r['final_pct'], 1)}% <= "
             f"{TARGETS['final_pct_test']:.0f}%: "
-            f"{_verdict(r['final_pct'], TARGETS['final_pct_test'])} points"
+            f"{_verdict(r['final_pct'], TARGETS['final_pct_test'], ' points')}"
             + (
                 f"; final down error {_f(abs(r['down_m']))} m <= {TARGETS['down_m']:.0f} m: "
-                f"{_verdict(abs(r['down_m']), TARGETS['down_m'])} m"
+                f"{_verdict(abs(r['down_m']), TARGETS['down_m'], ' m')}"
                 if key.startswith("vertical") and r["down_m"] is not None
                 else ""
             )
@@ -231,6 +232,12 @@ def test_section(tests: dict[str, dict[str, Any]], figures: list[Path]) -> list[
     lines += ["", FLOOR, "", TRIED, "", "Cross-validation of both paths: [crossval.md](crossval.md).", ""]
     lines += [f"![{f.stem}]({f.name})" for f in figures] + ["", END]
     return lines
+
+
+def folds_run(result: dict[str, Any]) -> str:
+    """"5-fold", or "4 of 5 folds" when --max-folds stopped short (the flights of the others are not in)."""
+    k, n = result["folds_k"], len(result["folds"])
+    return f"{k}-fold" if n == k else f"{n} of {k} folds"
 
 
 def crossval_section(result: dict[str, Any]) -> list[str]:
@@ -245,7 +252,7 @@ def crossval_section(result: dict[str, Any]) -> list[str]:
     members = result["members"]
     lines = [
         BEGIN,
-        f"## Displacement path vs scalar path ({result['folds_k']}-fold by flight, through the runtime)",
+        f"## Displacement path vs scalar path ({folds_run(result)} by flight, through the runtime)",
         "",
         f"Fold i holds out the flights at sorted positions i, i+k, ... of each folder (the scalar "
         f"cross-validation's folds); one joint displacement model ({members} member(s) per fold, "
@@ -292,10 +299,10 @@ def crossval_section(result: dict[str, Any]) -> list[str]:
             "",
             f"- final planar error median {_f(a['final_pct_median'], 1)}% <= "
             f"{TARGETS['final_pct_crossval']:.0f}%: "
-            f"{_verdict(a['final_pct_median'], TARGETS['final_pct_crossval'])}"
-            f" points (scalar path {_f(a['scalar_final_pct_median'], 1)}%)",
+            f"{_verdict(a['final_pct_median'], TARGETS['final_pct_crossval'], ' points')}"
+            f" (scalar path {_f(a['scalar_final_pct_median'], 1)}%)",
             f"- final down error median (vertical, 4 IMUs) {_f(v4['down_median_m'])} m <= "
-            f"{TARGETS['down_m']:.0f} m: {_verdict(v4['down_median_m'], TARGETS['down_m'])} m",
+            f"{TARGETS['down_m']:.0f} m: {_verdict(v4['down_median_m'], TARGETS['down_m'], ' m')}",
             f"- planar norm RMSE {_f(a['norm_rmse_m'], 3)} m vs scalar {_f(a['scalar_rmse_m'], 3)} m: "
             + ("met" if a["norm_rmse_m"] <= a["scalar_rmse_m"] else "missed"),
             f"- calibration: {_within_verdict(a['within_1sigma'])}",

@@ -490,12 +490,13 @@ def _json_figures(g: dict[str, Any]) -> dict[str, Any]:
 def write_crossval_protocols(reports_dir: Path, result: dict[str, Any]) -> Path:
     """reports/protocols.md, its cross-validation section: every held-out flight (the figures also into
     ``result["protocols"]``)."""
+    from trainer.displacement_report import folds_run
     from trainer.displacement_run import TEST
 
     rows = [r for fold in result["folds"] for r in fold["flights"] if "protocols" in r]
     tests = {f"{folder}/path_{p:02d}" for folder, p in TEST.items()}
     lines = [
-        f"## Cross-validation: {len(rows)} held-out flights ({result['folds_k']} folds), through the runtime",
+        f"## Cross-validation: {len(rows)} held-out flights ({folds_run(result)}), through the runtime",
         "",
         "Each fold's models (the cross-validation's recipe) on its held-out flights; medians (worst) over "
         "the flights. The settings were chosen on these flights less the test flights "
