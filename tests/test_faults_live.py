@@ -263,7 +263,10 @@ def test_c2_a_replay_says_what_it_could_not_deliver_and_a_stopped_one_is_not_don
     unfinished replay exited 0. Now its last line counts what no subscriber matched, a replay that
     delivered nothing exits 1, and one stopped by SIGTERM (or SIGINT) before its end exits 143 (130)."""
     log = str(need_flight(HORIZONTAL_04))
-    nobody = Proc(["replay", log, "--max", "--wait-s", "0.2", "--listen", endpoint(free_port())])
+    # --gnss-window all: every message of the log (a dataset log's default publishes its first 5 s of fixes)
+    nobody = Proc(
+        ["replay", log, "--max", "--gnss-window", "all", "--wait-s", "0.2", "--listen", endpoint(free_port())]
+    )
     assert nobody.wait(60) == 1, nobody.output()
     assert "not delivered: 19603 with no matching subscriber" in nobody.stderr[-1], nobody.stderr
     assert nobody.stderr[-1].endswith("nothing delivered")
