@@ -23,6 +23,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from runtime import version_line
+from runtime.core import shipped
 from runtime.core.errors import QuadnetError
 from runtime.core.frames import GeodeticOrigin
 from runtime.core.manifest import TRAJECTORIES
@@ -62,9 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--models",
         type=Path,
-        default=Path("models"),
+        default=None,
         metavar="DIR",
-        help="models directory with manifest.json (default %(default)s)",
+        help="models directory with manifest.json (default: the models shipped with the package)",
     )
     parser.add_argument(
         "--mode",
@@ -197,7 +198,7 @@ def run_main(args: argparse.Namespace) -> int:
     from runtime.edge.service import run_service
 
     run = RunSettings(
-        models_dir=args.models,
+        models_dir=args.models or shipped.models_dir(),
         mode=args.mode,
         drone_id=args.drone,
         trajectory=args.trajectory,
@@ -208,7 +209,7 @@ def run_main(args: argparse.Namespace) -> int:
         streaming=not args.no_streaming,
         zenoh=zenoh_settings(args),
         record=args.record,
-        replay=args.replay,
+        replay=shipped.flight_log(args.replay) if args.replay else None,
         replay_settings=replace(
             DEFAULTS.replay,
             drone_id=DEFAULTS.replay.drone_id if "*" in args.drone else args.drone,

@@ -22,7 +22,9 @@ from typing import Any
 
 import numpy as np
 
-FLIGHT = Path("data/flights/horizontal/path_04.mcap")
+from runtime.core.shipped import flights_dir
+
+FLIGHT = flights_dir() / "horizontal" / "path_04.mcap"
 DRONE = "bench-bridge"
 SUBSCRIBER = """
 import sys, time, zenoh

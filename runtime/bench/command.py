@@ -49,9 +49,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--models",
         type=Path,
-        default=Path("models"),
+        default=None,
         metavar="DIR",
-        help="models directory (default models/)",
+        help="models directory (default: the models shipped with the package)",
     )
     parser.add_argument(
         "--out",
@@ -116,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
     from runtime.bench.plan import QUICK, REALTIME_FLIGHT, TEST_FLIGHTS, Plan
     from runtime.bench.processes import pin
     from runtime.bench.scenario import Scenario, run_scenario, scenario
+    from runtime.core import shipped
     from runtime.core.manifest import read_manifest
 
     overrides = {
@@ -140,8 +141,9 @@ def run(args: argparse.Namespace) -> int:
     for path in (REALTIME_FLIGHT, *TEST_FLIGHTS.values()):
         if not path.is_file():
             raise QuadnetError(
-                f"{path} is missing: run `trainer import-dataset` first (run from the repo root)"
+                f"{path} is missing: run `trainer import-dataset` first"
             )
+    args.models = args.models or shipped.models_dir()
     entries = read_manifest(args.models)  # a bad models directory fails here, before any process starts
     t_start = time.monotonic()
     out: dict = {

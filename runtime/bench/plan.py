@@ -5,7 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-FLIGHTS = Path("data/flights")
+from runtime.core.shipped import flights_dir
+
+FLIGHTS = flights_dir()  # data/flights in a checkout; the wheel ships the two flights below
 REALTIME_FLIGHT = FLIGHTS / "horizontal" / "path_04.mcap"
 # Each trajectory's test flight (never trained on): the inference timing's windows and the int8 accuracy.
 TEST_FLIGHTS = {

@@ -8,6 +8,7 @@ import threading
 from dataclasses import replace
 from pathlib import Path
 
+from runtime.core.shipped import flight_log
 from runtime.edge.arguments import zenoh_options, zenoh_settings
 from runtime.edge.process import EXIT_UNDELIVERED, exit_status, stop_on_signals
 from runtime.edge.replay import ReplayStats, replay_log, replay_topics
@@ -99,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
         duration_s=args.duration_s,
         give_up_late_s=args.give_up_late_s,
     )
+    args.log = flight_log(args.log)  # a shipped flight by name (horizontal/path_04) after a pip install
     replay_topics(args.log)  # a bad log fails before the session opens
     plan = plan_session(zenoh_settings(args))
     stop = threading.Event()
