@@ -49,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="runtime",
         usage="%(prog)s [OPTIONS]            serve: IMU samples in over Zenoh, a position per epoch out\n"
-        "       %(prog)s COMMAND [OPTIONS]    replay, router, bridge or bench (%(prog)s COMMAND --help)",
+        "       %(prog)s COMMAND [OPTIONS]    {commands} (%(prog)s COMMAND --help)",
         description="QuadNet-MIMU edge runtime: IMU samples in over Zenoh, a 3D position per epoch out. "
         "Exit status: 0 done (or stopped by SIGINT/SIGTERM while serving), 1 a replay that delivered "
         "nothing, 2 a usage or input error (one line), 130 / 143 stopped by SIGINT / SIGTERM before a "
@@ -191,6 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
+    names = list(sub.choices)  # every subcommand in the usage line, whoever adds one
+    parser.usage = (parser.usage or "").replace("{commands}", f"{', '.join(names[:-1])} or {names[-1]}")
     return show_defaults(parser)
 
 

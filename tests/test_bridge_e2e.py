@@ -161,7 +161,7 @@ def test_bridge_streams_four_emulated_dots_into_the_runtime(tmp_path: Path) -> N
         assert np.abs(diff).max() < 2e-3  # the bridge's Euler from the quaternion = the sensor's own Euler
 
     # Status: four streaming, synced, at the output rate, no gaps, no reconnects; the last one "stopped".
-    streaming = [m for m in data.status if all(s.state == State.STREAMING for s in m.sensors)]
+    streaming = [m for m in data.status if all(s.state == State.STATE_STREAMING for s in m.sensors)]
     assert len(streaming) >= 3
     for m in streaming[1:]:
         assert all(s.connected and s.synced and s.gaps == 0 and s.reconnects == 0 for s in m.sensors)

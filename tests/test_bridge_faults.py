@@ -51,7 +51,7 @@ async def fly(world: World, settings: BridgeSettings, port: int, script) -> Brid
 
 async def streaming(bridge: Bridge, timeout_s: float = 30.0) -> None:
     for _ in range(int(timeout_s / 0.02)):
-        if all(st.state == State.STREAMING for st in bridge.stats.values()):
+        if all(st.state == State.STATE_STREAMING for st in bridge.stats.values()):
             return
         await asyncio.sleep(0.02)
     raise AssertionError(f"not every sensor streams: {bridge.stats}")
@@ -90,7 +90,7 @@ def test_faults_dropped_link_loss_stall_wrap_reboot_refused_sync_battery_power_o
         reboot = asyncio.create_task(at(5.0, "reboot", lambda: f3.reboot(1.0)))
         # The stall once imu 1 streams again after the link loss (on a busy machine its reconnect may take
         # longer than the schedule: a stall while it is down would not be one).
-        while not (bridge.stats[1].state == State.STREAMING and bridge.stats[1].reconnects >= 1):
+        while not (bridge.stats[1].state == State.STATE_STREAMING and bridge.stats[1].reconnects >= 1):
             await asyncio.sleep(0.02)
         await at(6.5, "stall", lambda: asyncio.sleep(0, setattr(f1.faults, "drop_next", 90)))  # 1.5 s silent
         await at(8.5, "power_off", f4.power_off)
@@ -143,7 +143,7 @@ def test_faults_dropped_link_loss_stall_wrap_reboot_refused_sync_battery_power_o
     # imu 4: battery low then the power-off report: both in the status and the log; not back afterwards.
     assert "battery low: 5 %" in events(bridge, 4) and "power-off report" in events(bridge, 4)
     seen4 = [next(s for s in m.sensors if s.imu_id == 4) for m in data.status]
-    assert any(s.state == State.POWERED_OFF for s in seen4)
+    assert any(s.state == State.STATE_POWERED_OFF for s in seen4)
     assert any(s.low_battery and s.battery_percent == 5 for s in seen4)
     assert streams[4].counter_gaps == 0  # padded payloads (63 bytes) decode as the 44 they carry
 
@@ -161,12 +161,12 @@ def test_faults_dropped_link_loss_stall_wrap_reboot_refused_sync_battery_power_o
     assert spread_ms < 15.0, spread_ms  # unsynced ones: the difference of minimum latencies (simulated)
 
     final = data.status[-1]
-    assert final.state == "stopped" and all(s.state == State.STOPPED for s in final.sensors)
+    assert final.state == "stopped" and all(s.state == State.STATE_STOPPED for s in final.sensors)
     rates = [
         s.rate_hz
         for m in data.status[2:-1]
         for s in m.sensors
-        if s.imu_id == 2 and s.state == State.STREAMING
+        if s.imu_id == 2 and s.state == State.STATE_STREAMING
     ]
     assert rates and abs(float(np.median(rates)) - 60.0) < 6.0  # the output rate, in simulated time
 
@@ -181,7 +181,7 @@ def test_no_mtu_exchange_fails_the_sensor_and_a_small_mtu_falls_back_to_rate_qua
 
     async def script(world: World, bridge: Bridge) -> None:
         for _ in range(1500):
-            if bridge.stats[1].state == State.FAILED and bridge.stats[3].samples > 120:
+            if bridge.stats[1].state == State.STATE_FAILED and bridge.stats[3].samples > 120:
                 break
             await asyncio.sleep(0.02)
 
@@ -195,7 +195,7 @@ def test_no_mtu_exchange_fails_the_sensor_and_a_small_mtu_falls_back_to_rate_qua
         sub.wait_quiet(0.3)
     data = sub.data
     # imu 1: Custom mode 5 cut to 20 bytes, rate quantities would not fit either: left out, FAILED, said so.
-    assert bridge.stats[1].state == State.FAILED and "20-byte notifications" in bridge.stats[1].detail
+    assert bridge.stats[1].state == State.STATE_FAILED and "20-byte notifications" in bridge.stats[1].detail
     assert 1 not in data.imu and bridge.sessions[1].truncated >= settings.truncated_limit
     assert world.fakes[0].events[-2:] == ["stop", "disconnect:19"]  # its measurement stopped
     # imu 2: ATT MTU 40 carries rate quantities (28 bytes): acc and gyr, no orientation, and it says so.
@@ -236,7 +236,7 @@ def test_c2_bug5_a_link_lost_during_a_reconnect_is_retried_not_the_end_of_the_se
         world, bridge = asyncio.run(main())
     assert bridge.stats[1].reconnects >= 8 and world.notify_faults[MACS[0]] == 0
     assert "connect failed: the link went down during the exchange" in events(bridge, 1)
-    assert bridge.stats[1].state == State.STOPPED and bridge.stats[1].samples > 0
+    assert bridge.stats[1].state == State.STATE_STOPPED and bridge.stats[1].samples > 0
     s1 = check_stream(sub.data.imu[1], world.fakes[0].rows)
     assert s1.rows[-1] > s1.rows[0]
 
@@ -252,7 +252,7 @@ def test_c2_a_sensor_refusing_every_connect_holds_no_other_back_and_is_said() ->
 
     async def script(world: World, bridge: Bridge) -> None:
         t0 = world.clock.now()
-        while not all(bridge.stats[k].state == State.STREAMING for k in (2, 3)):
+        while not all(bridge.stats[k].state == State.STATE_STREAMING for k in (2, 3)):
             assert world.clock.now() - t0 < 30, bridge.stats
             await asyncio.sleep(0.02)
         took["start"] = world.clock.now() - t0
@@ -260,7 +260,7 @@ def test_c2_a_sensor_refusing_every_connect_holds_no_other_back_and_is_said() ->
         t1 = world.clock.now()
         await world.fakes[1].link_loss()
         await asyncio.sleep(0.05)
-        while bridge.stats[2].state != State.STREAMING:
+        while bridge.stats[2].state != State.STATE_STREAMING:
             assert world.clock.now() - t1 < 30, bridge.stats
             await asyncio.sleep(0.02)
         took["reconnect"] = world.clock.now() - t1
@@ -277,6 +277,6 @@ def test_c2_a_sensor_refusing_every_connect_holds_no_other_back_and_is_said() ->
 
         _, bridge = asyncio.run(main())
     assert took["start"] < 6.0 and took["reconnect"] < 4.0, took
-    assert bridge.stats[1].state != State.STREAMING and 1 not in sub.data.imu
+    assert bridge.stats[1].state != State.STATE_STREAMING and 1 not in sub.data.imu
     said = [text for imu, text, warning in bridge.events if imu == 1 and warning]
     assert said and all("connect failed" in t for t in said) and len(said) < 20, said

@@ -67,6 +67,15 @@ def test_runtime_usage_shows_the_subcommand_as_optional() -> None:
     assert "``" not in bench and "runtime bench:" in bench  # no reStructuredText marks
 
 
+def test_runtime_usage_line_names_every_subcommand() -> None:
+    result = python("-m", "runtime.cli", "--help")
+    usage = result.stdout.split("\n\n")[0]  # the usage block, before the description
+    (sub,) = (a for a in runtime.cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert result.returncode == 0 and len(sub.choices) >= 6
+    for name in sub.choices:
+        assert re.search(rf"\b{name}\b", usage), (name, usage)
+
+
 def hidden(*modules: str) -> str:
     """Python code that makes ``modules`` unimportable (as on the edge install), then runs trainer's main."""
     return (

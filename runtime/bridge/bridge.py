@@ -49,7 +49,7 @@ def _not_ours() -> bool:
 
 @dataclass
 class SensorStats:
-    state: int = State.CONNECTING
+    state: int = State.STATE_CONNECTING
     detail: str = ""
     samples: int = 0
     gaps: int = 0
@@ -165,7 +165,7 @@ class Bridge:
 
     async def _bring_up(self, session: DotSession) -> bool:
         stats = self.stats[session.imu_id]
-        stats.state = State.CONNECTING
+        stats.state = State.STATE_CONNECTING
         try:
             was_synced = session.synced
             await session.connect()
@@ -208,7 +208,7 @@ class Bridge:
         if stats.streamed:
             stats.reconnects += 1
         stats.streamed = True
-        stats.state = State.STREAMING
+        stats.state = State.STATE_STREAMING
         stats.streaming_since_us = self.clock.now_us()
         return True
 
@@ -238,18 +238,18 @@ class Bridge:
         first, last = self.settings.reconnect_backoff_s
         backoff = first
         while not self.stop.is_set():
-            if session.connected and stats.state == State.STREAMING:
+            if session.connected and stats.state == State.STATE_STREAMING:
                 why = await self._watch(session)
                 if why is None:
                     return
                 self._on_event(session, f"{why}: reconnecting", True)
             if session.too_small is not None:
-                stats.state, stats.detail = State.FAILED, session.too_small
+                stats.state, stats.detail = State.STATE_FAILED, session.too_small
                 self._on_event(session, f"left out: {session.too_small}", True)
                 await self._guarded(session, session.stop())
                 await session.disconnect()
                 return
-            stats.state = State.POWERED_OFF if session.powered_off else State.RECONNECTING
+            stats.state = State.STATE_POWERED_OFF if session.powered_off else State.STATE_RECONNECTING
             await session.disconnect()
             if await self._sleep(last if session.powered_off else backoff):
                 return
@@ -331,8 +331,8 @@ class Bridge:
                 await self._guarded(session, session.stop())
             await session.disconnect()
             stats = self.stats[session.imu_id]
-            if stats.state != State.FAILED:
-                stats.state = State.STOPPED
+            if stats.state != State.STATE_FAILED:
+                stats.state = State.STATE_STOPPED
         self._publish_status()
 
     async def _guarded(self, session: DotSession, op: object) -> object:

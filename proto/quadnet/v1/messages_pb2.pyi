@@ -195,19 +195,19 @@ class BridgeSensorStatus(_message.Message):
     class State(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
         __slots__ = ()
         STATE_UNSPECIFIED: _ClassVar[BridgeSensorStatus.State]
-        CONNECTING: _ClassVar[BridgeSensorStatus.State]
-        STREAMING: _ClassVar[BridgeSensorStatus.State]
-        RECONNECTING: _ClassVar[BridgeSensorStatus.State]
-        POWERED_OFF: _ClassVar[BridgeSensorStatus.State]
-        FAILED: _ClassVar[BridgeSensorStatus.State]
-        STOPPED: _ClassVar[BridgeSensorStatus.State]
+        STATE_CONNECTING: _ClassVar[BridgeSensorStatus.State]
+        STATE_STREAMING: _ClassVar[BridgeSensorStatus.State]
+        STATE_RECONNECTING: _ClassVar[BridgeSensorStatus.State]
+        STATE_POWERED_OFF: _ClassVar[BridgeSensorStatus.State]
+        STATE_FAILED: _ClassVar[BridgeSensorStatus.State]
+        STATE_STOPPED: _ClassVar[BridgeSensorStatus.State]
     STATE_UNSPECIFIED: BridgeSensorStatus.State
-    CONNECTING: BridgeSensorStatus.State
-    STREAMING: BridgeSensorStatus.State
-    RECONNECTING: BridgeSensorStatus.State
-    POWERED_OFF: BridgeSensorStatus.State
-    FAILED: BridgeSensorStatus.State
-    STOPPED: BridgeSensorStatus.State
+    STATE_CONNECTING: BridgeSensorStatus.State
+    STATE_STREAMING: BridgeSensorStatus.State
+    STATE_RECONNECTING: BridgeSensorStatus.State
+    STATE_POWERED_OFF: BridgeSensorStatus.State
+    STATE_FAILED: BridgeSensorStatus.State
+    STATE_STOPPED: BridgeSensorStatus.State
     IMU_ID_FIELD_NUMBER: _ClassVar[int]
     ADDRESS_FIELD_NUMBER: _ClassVar[int]
     STATE_FIELD_NUMBER: _ClassVar[int]
