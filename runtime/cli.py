@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
 from collections.abc import Sequence
 from dataclasses import replace
@@ -28,6 +29,7 @@ from runtime.core.errors import QuadnetError
 from runtime.core.frames import GeodeticOrigin
 from runtime.core.manifest import TRAJECTORIES
 from runtime.core.windows import MODES
+from runtime.edge import logs
 from runtime.edge.arguments import show_defaults, zenoh_options, zenoh_settings
 from runtime.edge.process import EXIT_INTERRUPTED
 from runtime.edge.settings import DEFAULTS, HEADINGS, MODELS, RunSettings, ViewSettings
@@ -232,10 +234,14 @@ def run_main(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    logs.configure_from(args)
     try:
         return int(args.run(args) or 0)
     except QuadnetError as exc:
-        print(f"runtime: error: {exc}", file=sys.stderr, flush=True)
+        if getattr(args, "log_format", None) == "json":  # a log collector's stream stays JSON
+            logging.getLogger("runtime").error(f"error: {exc}")
+        else:
+            print(f"runtime: error: {exc}", file=sys.stderr, flush=True)
         return 2
     except KeyboardInterrupt:
         print("runtime: interrupted", file=sys.stderr, flush=True)

@@ -140,7 +140,8 @@ def test_sigint_before_the_end_exits_130() -> None:
     finally:
         demo.kill()
         replay.kill()
-    assert "runtime: stopped by SIGINT" in demo.stderr and "summary" not in "\n".join(demo.stdout)
+    assert any(" runtime: stopped by SIGINT" in line for line in demo.stderr)
+    assert "summary" not in "\n".join(demo.stdout)
 
 
 def test_sigint_interrupts_a_trainer_command_with_130(tmp_path: Path) -> None:

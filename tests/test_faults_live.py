@@ -279,7 +279,7 @@ def test_c2_a_replay_says_what_it_could_not_deliver_and_a_stopped_one_is_not_don
         unfinished.signal(signal.SIGTERM)
         assert unfinished.wait(10) == 143, unfinished.output()
         sub.undeclare()
-    assert unfinished.stderr[-1].startswith("replay: stopped: ") and "every one" in unfinished.stderr[-1]
+    assert " replay: stopped: " in unfinished.stderr[-1] and "every one" in unfinished.stderr[-1]
 
 
 def test_a_replay_without_truth_and_with_a_zenoh_config_file_still_summarises(tmp_path: Path) -> None:

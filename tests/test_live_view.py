@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import json
+import re
 import socket
 import struct
 import time
@@ -229,6 +230,6 @@ def test_a_viewer_sending_garbage_is_a_few_lines_on_stderr() -> None:
     finally:
         rt.kill()
     sdk = [line for line in rt.stderr if "Invalid message" in line]
-    assert 2 <= len(sdk) <= 20 and all(line.startswith("runtime: foxglove: ") for line in sdk), len(sdk)
+    assert 2 <= len(sdk) <= 20 and all(re.search(r"Z \w+ foxglove[.\w]*: ", line) for line in sdk), sdk
     assert len(got["messages"]["position"]) >= 30
     assert "Traceback" not in "\n".join(rt.output())

@@ -226,7 +226,7 @@ def test_c2_the_router_exits_within_2_s_under_load() -> None:
         for p in procs:
             p.kill()
     assert rc == 0 and elapsed < 2.0, (rc, elapsed, rtr.output())
-    assert rtr.stderr[-1].startswith("router: stopped by SIGTERM"), rtr.output()
+    assert re.search(r"Z (INFO|WARNING) router: stopped by SIGTERM", rtr.stderr[-1]), rtr.output()
 
 
 def make_certs(out: Path) -> Path:

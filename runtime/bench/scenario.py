@@ -177,7 +177,7 @@ def run_scenario(s: Scenario, workdir: Path, cpus: tuple[int, ...]) -> ScenarioR
     try:
         runtime = Child(f"{s.name}-runtime", _runtime_args(s, endpoint, diagnostics_path), workdir, cpus)
         children.append(runtime)
-        runtime.wait_line(r"^runtime: ready", 60)
+        runtime.wait_line(r" runtime: ready", 60)
         arrivals_path = workdir / f"{s.name}-subscriber.json"
         subscriber = Child(
             f"{s.name}-subscriber",

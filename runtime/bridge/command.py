@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import logging
 import signal
-import sys
 import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -153,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
     plan = plan_session(settings.zenoh)
     with open_session(plan) as session:
         if plan.listen:
-            print(f"bridge: listening on {', '.join(plan.listen)}", file=sys.stderr, flush=True)
+            _log(f"bridge: listening on {', '.join(plan.listen)}")
         return asyncio.run(_serve(settings, session, args.emulate))
 
 
@@ -168,7 +168,13 @@ def _check_emulation(path: Path) -> None:
 
 
 def _log(text: str) -> None:
-    print(text, file=sys.stderr, flush=True)
+    """The bridge's lines ("bridge: imuK: warning: ...") as records of the logger "bridge"."""
+    text = text.removeprefix("bridge: ")
+    sensor, _, rest = text.partition(": warning: ")
+    if rest:
+        logging.getLogger("bridge").warning(f"{sensor}: {rest}")
+    else:
+        logging.getLogger("bridge").info(text)
 
 
 @asynccontextmanager

@@ -48,8 +48,8 @@ def flights_dir() -> Path:
 def flight_log(path: Path) -> Path:
     """``path`` itself where it exists, else the shipped flight it names (``horizontal/path_04``, with or
     without ``.mcap`` or ``data/flights/``: what a checkout's commands say works after a pip install)."""
-    if path.exists():
-        return path
+    if path.exists() or path.is_absolute():
+        return path  # an absolute path is no shipped name: its reader says it does not exist
     name = path.as_posix().removeprefix("data/flights/")
     shipped = flights_dir() / (name if name.endswith(".mcap") else f"{name}.mcap")
     if shipped.is_file():

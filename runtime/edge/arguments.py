@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from runtime.edge.logs import log_options
 from runtime.edge.settings import ZENOH_MODES, ZenohSettings
 
 
@@ -44,6 +45,7 @@ def zenoh_options(parser: argparse.ArgumentParser, suppress: bool = False) -> No
         default=default([]),
         help="endpoint to listen on (repeatable; default: a free tcp/127.0.0.1 port, printed)",
     )
+    log_options(parser, suppress)  # every command with a Zenoh session is a service: it logs
 
 
 def zenoh_settings(args: argparse.Namespace) -> ZenohSettings:

@@ -142,7 +142,7 @@ def record(
 def counters_line(rec: Mapping[str, Any]) -> str:
     values = {**rec["counters"], "drones": rec["drones"], "received": rec["received"]}
     values["behind_batches"] = rec["behind_batches"]
-    return "runtime: " + " ".join(f"{k}={v}" for k, v in values.items())
+    return " ".join(f"{k}={v}" for k, v in values.items())
 
 
 def stages_line(rec: Mapping[str, Any]) -> str | None:
@@ -150,7 +150,7 @@ def stages_line(rec: Mapping[str, Any]) -> str | None:
     if not stages:
         return None
     parts = " ".join(f"{name}={value:.3f}" for name, value in stages.items())
-    return f"runtime: latency stages p50 ms: {parts} batches={rec['batches']}"
+    return f"latency stages p50 ms: {parts} batches={rec['batches']}"
 
 
 def check_record_path(path: Path) -> None:

@@ -23,6 +23,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 from runtime.core.errors import QuadnetError
 from runtime.core.ratelimit import RateLimit, route_logger
+from runtime.edge import logs
 from runtime.edge.settings import ViewSettings
 
 SERVER_NAME = "quadnet-runtime"
@@ -46,6 +47,7 @@ class LiveView:
         self._foxglove = foxglove
         self.settings = settings
         self._log_handler = route_logger(SDK_LOGGER, sys.stderr, "runtime: foxglove", SDK_LINES)
+        self._log_handler.setFormatter(logs.formatter())  # the service log's format (text or JSON)
         self._suppressed_before = SDK_LINES.suppressed_total
         self._context = foxglove.Context()  # this run's channels only (several runtimes in one process)
         try:
@@ -120,4 +122,4 @@ class LiveView:
         logger.propagate = True
         left_out = SDK_LINES.suppressed_total - self._suppressed_before
         if left_out:
-            print(f"runtime: foxglove: {left_out} more of its lines not shown", file=sys.stderr)
+            logging.getLogger("runtime.foxglove").warning("%d more of the SDK's lines not shown", left_out)

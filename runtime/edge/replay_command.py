@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import sys
+import logging
 import threading
 from dataclasses import replace
 from pathlib import Path
@@ -104,19 +104,18 @@ def run(args: argparse.Namespace) -> int:
     replay_topics(args.log)  # a bad log fails before the session opens
     plan = plan_session(zenoh_settings(args))
     stop = threading.Event()
-    say = lambda line: print(f"replay: {line}", file=sys.stderr, flush=True)  # noqa: E731
-    with stop_on_signals(stop) as caught, open_session(plan, stop, say) as session:
+    log = logging.getLogger("replay")
+    with stop_on_signals(stop) as caught, open_session(plan, stop, log.info) as session:
         if plan.listen:
             print(f"replay: listening on {', '.join(plan.listen)}", flush=True)
         stats = replay_log(session, args.log, settings, stop, drones)
     late = settings.give_up_late_s is not None and stats.max_late_s > settings.give_up_late_s
     how = "stopped" if stop.is_set() else ("gave up, behind schedule" if late else "done")
     where = f"quadnet/{drones[0]}/" if len(drones) == 1 else f"{len(drones)} drones"
-    print(
-        f"replay: {how}: {stats.published} messages of {args.log} on {where} in {stats.wall_s:.2f} s"
+    log.log(
+        logging.INFO if stats.delivered or not stats.published else logging.WARNING,
+        f"{how}: {stats.published} messages of {args.log} on {where} in {stats.wall_s:.2f} s"
         f" (at worst {stats.max_late_s * 1e3:.1f} ms behind schedule); {undelivered_text(stats)}",
-        file=sys.stderr,
-        flush=True,
     )
     if caught:
         return exit_status(caught)

@@ -14,6 +14,7 @@ restart, and reconnect).
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 import threading
@@ -21,9 +22,12 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from runtime.edge.logs import log_options
 from runtime.edge.process import signal_name, stop_on_signals
 from runtime.edge.settings import ZenohSettings
 from runtime.edge.transport import open_session, plan_session
+
+log = logging.getLogger("router")
 
 # Zenoh's own default port, on loopback unless the config file or --listen says otherwise (the project's
 # safe default: a router for other machines is a deliberate choice, made in its config).
@@ -65,6 +69,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="a zenoh json5 router config (TLS, access control); the options above win over it "
         "(default: none, the safe defaults: no scouting, bounded messages)",
     )
+    log_options(p, suppress=True)
     p.set_defaults(run=run)
 
 
@@ -82,25 +87,18 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     with stop_on_signals(stop) as caught, open_session(plan) as session:
         links = f"; connecting to {', '.join(plan.connect)}" if plan.connect else ""
-        print(
-            f"router: listening on {', '.join(plan.listen)}{links} (zid {session.info.zid()})",
-            file=sys.stderr,
-            flush=True,
-        )
+        log.info(f"listening on {', '.join(plan.listen)}{links} (zid {session.info.zid()})")
         while not stop.wait(0.1):
             pass
         stopped_at = time.monotonic()
-        how = f"router: stopped by {signal_name(caught[0])}" if caught else "router: stopped"
+        how = f"stopped by {signal_name(caught[0])}" if caught else "stopped"
         closer = threading.Thread(target=session.close, name="quadnet-router-close", daemon=True)
         closer.start()
         closer.join(max(0.1, CLOSE_BUDGET_S - (time.monotonic() - stopped_at)))
         if closer.is_alive():  # a blocked link holds the close up: cut it, as a restart would
-            print(
-                f"{how} (links still blocked after {CLOSE_BUDGET_S:g} s were cut)",
-                file=sys.stderr,
-                flush=True,
-            )
+            log.warning(f"{how} (links still blocked after {CLOSE_BUDGET_S:g} s were cut)")
+            logging.shutdown()
             sys.stdout.flush()
             os._exit(0)
-    print(how, file=sys.stderr, flush=True)
+    log.info(how)
     return 0

@@ -16,6 +16,7 @@ one over loopback (the README's first command), and the run ends with the summar
 from __future__ import annotations
 
 import json
+import logging
 import sys
 import threading
 import time
@@ -42,6 +43,8 @@ from runtime.edge.transport import LOOPBACK, Inbound, SessionPlan, connected_to,
 from runtime.edge.worker import FLUSH, STOP, TICK, Worker
 from runtime.edge.zenoh_config import inbound_message_bytes, queue_capacity
 from runtime.flightlog import check_recording_path, read_flight, read_flight_meta
+
+log = logging.getLogger("runtime")
 
 TICK_PERIOD_S = 0.5
 # A drone pattern's wake-up key takes this for its '*' (``select_drones``).
@@ -138,7 +141,7 @@ def run_service(run: RunSettings, out: TextIO = sys.stdout, err: TextIO = sys.st
     with stop_on_signals(stop) as caught, long_lived_heap():
         worker = _serve(run, drones, models, tracker_settings, plan, replay_zenoh, meta, stop, out, err)
     if caught:
-        print(f"runtime: stopped by {signal_name(caught[0])}", file=err, flush=True)
+        log.info("stopped by %s", signal_name(caught[0]))
     if worker.error is not None:
         raise QuadnetError(f"the runtime's worker failed: {type(worker.error).__name__}: {worker.error}")
     counters = worker.fleet.counters()
@@ -167,10 +170,10 @@ def run_service(run: RunSettings, out: TextIO = sys.stdout, err: TextIO = sys.st
         latency_ms=worker.latency_ms,
         signal=signal_name(caught[0]) if caught else None,
     )
-    print(diagnostics.counters_line(record), file=err, flush=True)
+    log.info(diagnostics.counters_line(record))
     stages = diagnostics.stages_line(record)
     if stages:
-        print(stages, file=err, flush=True)
+        log.info(stages)
     if run.diagnostics is not None:
         diagnostics.write_record(run.diagnostics, record)
     return exit_status(caught) if run.replay else 0
@@ -215,7 +218,7 @@ def _serve(
     out: TextIO,
     err: TextIO,
 ) -> Worker:
-    with open_session(plan, stop, lambda line: print(f"runtime: {line}", file=err, flush=True)) as session:
+    with open_session(plan, stop, log.info) as session:
         taps = _taps(run, models, tracker_settings, meta)
         fleet = Fleet(
             session,
@@ -242,11 +245,9 @@ def _serve(
             links.append(f"connected to {', '.join(far)}" + (" (router)" if plan.mode == "client" else ""))
         if taps is not None and taps.view is not None:
             links.append(f"foxglove on {taps.view.url}")
-        print(
-            f"runtime: ready: drone {drones.drone}, {run.mode}, models {', '.join(models.names)}, "
-            f"subscribed {drones.key}; {'; '.join(links) or 'no link yet'}",
-            file=err,
-            flush=True,
+        log.info(
+            f"ready: drone {drones.drone}, {run.mode}, models {', '.join(models.names)}, "
+            f"subscribed {drones.key}; {'; '.join(links) or 'no link yet'}"
         )
         try:
             ticker = threading.Thread(
@@ -268,13 +269,9 @@ def _serve(
             inbound.close()  # ends the worker's draining of what came after
             worker.join(1.0)
             if worker.unprocessed:
-                print(
-                    f"runtime: {worker.unprocessed} queued message(s) not processed at shutdown",
-                    file=err,
-                    flush=True,
-                )
+                log.warning("%d queued message(s) not processed at shutdown", worker.unprocessed)
             if taps is not None:
-                _close_taps(taps, err)
+                _close_taps(taps)
     return worker
 
 
@@ -295,20 +292,19 @@ def _taps(run: RunSettings, models: ModelSet, tracker: TrackerSettings, meta: di
     return Taps(recorder, view, models.spec.window_s, origin)
 
 
-def _close_taps(taps: Taps, err: TextIO) -> None:
+def _close_taps(taps: Taps) -> None:
     taps.close()
     if taps.recorder is not None:
-        print(
-            f"runtime: recorded {taps.recorder.message_count} messages to {taps.recorder.path}",
-            file=err,
-            flush=True,
+        logging.getLogger("runtime.recorder").info(
+            "recorded %d messages to %s", taps.recorder.message_count, taps.recorder.path
         )
     if taps.view is not None:
         view = taps.view
-        print(
-            f"runtime: foxglove: {view.sent} messages sent to the view, {view.dropped} dropped (view behind)",
-            file=err,
-            flush=True,
+        logging.getLogger("runtime.foxglove").log(
+            logging.WARNING if view.dropped else logging.INFO,
+            "%d messages sent to the view, %d dropped (view behind)",
+            view.sent,
+            view.dropped,
         )
 
 

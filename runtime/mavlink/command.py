@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
 import threading
 from dataclasses import replace
 from typing import TYPE_CHECKING
@@ -175,18 +174,8 @@ def settings_of(args: argparse.Namespace) -> MavlinkSettings:
     )
 
 
-def _logging() -> None:
-    log = logging.getLogger("runtime.mavlink")
-    if not log.handlers:
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter("%(asctime)s.%(msecs)03d mavlink: %(message)s", "%H:%M:%S"))
-        log.addHandler(handler)
-        log.setLevel(logging.INFO)
-        log.propagate = False
-
-
 def _say(line: str) -> None:
-    print(f"mavlink: {line}", file=sys.stderr, flush=True)
+    logging.getLogger("runtime.mavlink").info(line)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -198,7 +187,6 @@ def run(args: argparse.Namespace) -> int:
     from runtime.edge.transport import open_session, plan_session
     from runtime.mavlink.service import MavlinkService, summary_line
 
-    _logging()
     plan = plan_session(settings.zenoh)
     stop = threading.Event()
     with stop_on_signals(stop) as caught, open_session(plan, stop, _say) as session:
