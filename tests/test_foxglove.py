@@ -78,6 +78,8 @@ def test_a_recording_carries_the_trajectories_in_foxglove_schemas(recording: Pat
         "foxglove/estimate_pose": "foxglove.PoseInFrame",
         "foxglove/estimate_path": "foxglove.PosesInFrame",
         "foxglove/estimate_location": "foxglove.LocationFix",
+        "foxglove/estimate_uncertainty": "foxglove.SceneUpdate",
+        "foxglove/log": "foxglove.Log",
     }
     n_pos, n_truth = counts["position"], counts["truth"]
     assert n_pos == 40 and n_truth == 401
@@ -113,6 +115,55 @@ def test_a_recording_carries_the_trajectories_in_foxglove_schemas(recording: Pat
     assert pairs == {("enu", "ned"), ("enu", "truth"), ("enu", "estimate")}
     static = next(f for f in frames if f.child_frame_id == "ned").rotation
     assert (static.x, static.y, static.z, static.w) == pytest.approx((math.sqrt(0.5), math.sqrt(0.5), 0, 0))
+
+
+def test_a_recording_shows_the_estimates_uncertainty_and_logs_its_status(recording: Path) -> None:
+    """Every estimate's LocationFix has the position's covariance (east, north, up; m^2) and its type; the
+    3D view gets its 1-sigma as a SceneUpdate (the east-north ellipse and the ellipsoid); the status and
+    warnings are foxglove.Log messages."""
+    from foxglove_schemas_protobuf.LocationFix_pb2 import LocationFix
+    from foxglove_schemas_protobuf.Log_pb2 import Log
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    rec = records(recording)
+    positions = [PositionEstimate.FromString(d) for _, _, d in rec["position"]]
+    fixes = [LocationFix.FromString(d) for _, _, d in rec["foxglove/estimate_location"]]
+    scenes = [SceneUpdate.FromString(d) for _, _, d in rec["foxglove/estimate_uncertainty"]]
+    assert len(positions) == len(fixes) == len(scenes) == 40
+    for p, fix, scene in zip(positions, fixes, scenes, strict=True):
+        s = p.position_sigma_m
+        assert s.x > 0 and s.y > 0 and s.z > 0  # the displacement path: a 1-sigma per epoch
+        assert fix.position_covariance_type in (LocationFix.DIAGONAL_KNOWN, LocationFix.KNOWN)
+        cov = list(fix.position_covariance)
+        assert len(cov) == 9 and cov[1] == cov[3] and cov[2] == cov[5] == cov[6] == cov[7] == 0
+        assert cov[0] == pytest.approx(s.y**2) and cov[4] == pytest.approx(s.x**2)  # east, north
+        assert cov[8] == pytest.approx(s.z**2)
+        (entity,) = scene.entities
+        assert entity.id == "estimate_1sigma" and entity.frame_id == "enu"
+        (sphere,), (loop,) = entity.spheres, entity.lines
+        assert sphere.pose.position == loop.pose.position
+        got = (sphere.pose.position.x, sphere.pose.position.y, sphere.pose.position.z)
+        assert got == pytest.approx(ned_to_enu(p.north_m, p.east_m, p.down_m), abs=1e-9)
+        # without a north-east term the axes are east and north: 2 sigma across, whichever is larger first
+        axes = sorted((sphere.size.x, sphere.size.y))
+        assert axes == pytest.approx(sorted((2 * s.x, 2 * s.y))) and sphere.size.z == pytest.approx(2 * s.z)
+        assert len(loop.points) >= 24 and loop.type == loop.LINE_LOOP
+    logs = [Log.FromString(d) for _, _, d in rec["foxglove/log"]]
+    assert logs and all(log.name == "quadnet-runtime" and log.message for log in logs)
+    assert logs[0].message.startswith("epoch ") and {log.level for log in logs} <= {Log.INFO, Log.WARNING}
+    # A status without an estimate, and drops as they grow, are warnings (what a run under attack shows).
+    from proto.quadnet.v1.messages_pb2 import DroneStatus
+    from runtime.flightlog.foxglove import LOG_TOPIC, FoxgloveTopics
+
+    topics = FoxgloveTopics()
+    status = DroneStatus(epoch=7, status="no estimate: no input for 1.0 s", dropped={"malformed": 3})
+    out = [m for t, m in topics.derive("status", status, 1) if t == LOG_TOPIC]
+    assert [(log.level, log.message) for log in out] == [
+        (Log.WARNING, "epoch 7: no estimate: no input for 1.0 s"),
+        (Log.WARNING, "inputs dropped: malformed +3"),
+    ]
+    status.dropped["malformed"] = 3  # no more since: no drop line
+    assert len(topics.derive("status", status, 2)) == 1
 
 
 def test_a_recording_stores_each_messages_own_time_as_publish_time(recording: Path) -> None:
@@ -262,12 +313,14 @@ def test_the_layout_opens_a_recording_with_the_3d_view_the_map_and_plots(recordi
     panels = layout["configById"]
     leaves = layout_leaves(layout["layout"])
     assert sorted(leaves) == sorted(panels)
-    assert {p.split("!")[0] for p in leaves} == {"3D", "map", "Plot"}
+    assert {p.split("!")[0] for p in leaves} == {"3D", "map", "Plot", "RosOut"}
     summary = topic_summary(recording)
     three_d = panels["3D!quadnet"]
     assert three_d["followTf"] == "enu"
     for topic in three_d["topics"]:
         assert topic in summary, topic
+    assert {"foxglove/estimate_uncertainty", "foxglove/estimate_pose"} <= set(three_d["topics"])
+    assert summary[panels["RosOut!quadnet"]["topicToRender"]][0] == "foxglove.Log"  # the Log panel
     map_panel = panels["map!quadnet"]
     assert map_panel["followTopic"] in summary and all(t in summary for t in map_panel["topicColors"])
     plotted = []
