@@ -82,6 +82,22 @@ class RepeatKey(RateLimitFilter):
 _format = DEFAULT_FORMAT
 
 
+class _Stderr(logging.StreamHandler):
+    """To whatever ``sys.stderr`` is when a record is written (a ``main()`` run under a test's captured
+    stderr leaves no handler on a closed stream behind)."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property  # type: ignore[override]
+    def stream(self) -> TextIO:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value: TextIO) -> None:
+        pass
+
+
 def formatter() -> logging.Formatter:
     """The formatter of the configured format (text before ``configure``)."""
     return JsonFormatter() if _format == "json" else TextFormatter()
@@ -99,7 +115,7 @@ def configure(
     root = logging.getLogger()
     for old in [h for h in root.handlers if getattr(h, _HANDLER_FLAG, False)]:
         root.removeHandler(old)
-    handler = logging.StreamHandler(stream if stream is not None else sys.stderr)
+    handler = logging.StreamHandler(stream) if stream is not None else _Stderr()
     setattr(handler, _HANDLER_FLAG, True)
     handler.setFormatter(formatter())
     handler.addFilter(RepeatKey(RateLimit(**REPEATS)))
