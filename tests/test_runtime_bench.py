@@ -381,7 +381,7 @@ def test_bench_quick_writes_every_figure(tmp_path: Path) -> None:
     assert hostile["fleet_counters"]["too_many_drones"] >= 500 - 128
     assert hostile["dropped"]["malformed"] + hostile["dropped"]["oversize"] > 100
     fleet = report["fleet"]
-    assert fleet["max_drones"] >= 1 and fleet["steps"]
+    assert fleet["max_drones"] >= 1 and fleet["steps"], result.stderr[-3000:]
     for step in fleet["steps"]:
         check_run(step, step["drones"], min_epochs=step["drones"])
         assert step["held"] == (step["verdict"] == "held")
