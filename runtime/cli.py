@@ -18,16 +18,19 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
 from runtime import version_line
+from runtime.core import shipped
 from runtime.core.errors import QuadnetError
 from runtime.core.frames import GeodeticOrigin
 from runtime.core.manifest import TRAJECTORIES
 from runtime.core.windows import MODES
+from runtime.edge import logs
 from runtime.edge.arguments import show_defaults, zenoh_options, zenoh_settings
 from runtime.edge.process import EXIT_INTERRUPTED
 from runtime.edge.settings import DEFAULTS, HEADINGS, MODELS, RunSettings, ViewSettings
@@ -49,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="runtime",
         usage="%(prog)s [OPTIONS]            serve: IMU samples in over Zenoh, a position per epoch out\n"
-        "       %(prog)s COMMAND [OPTIONS]    replay, router, bridge or bench (%(prog)s COMMAND --help)",
+        "       %(prog)s COMMAND [OPTIONS]    {commands} (%(prog)s COMMAND --help)",
         description="QuadNet-MIMU edge runtime: IMU samples in over Zenoh, a 3D position per epoch out. "
         "Exit status: 0 done (or stopped by SIGINT/SIGTERM while serving), 1 a replay that delivered "
         "nothing, 2 a usage or input error (one line), 130 / 143 stopped by SIGINT / SIGTERM before a "
@@ -63,9 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--models",
         type=Path,
-        default=Path("models"),
+        default=None,
         metavar="DIR",
-        help="models directory with manifest.json (default %(default)s)",
+        help="models directory with manifest.json (default: the models shipped with the package)",
     )
     parser.add_argument(
         "--mode",
@@ -192,6 +195,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
+    names = list(sub.choices)  # every subcommand in the usage line, whoever adds one
+    parser.usage = (parser.usage or "").replace("{commands}", f"{', '.join(names[:-1])} or {names[-1]}")
     return show_defaults(parser)
 
 
@@ -205,7 +210,7 @@ def run_main(args: argparse.Namespace) -> int:
         )
 
     run = RunSettings(
-        models_dir=args.models,
+        models_dir=args.models or shipped.models_dir(),
         mode=args.mode,
         drone_id=args.drone,
         trajectory=args.trajectory,
@@ -216,7 +221,7 @@ def run_main(args: argparse.Namespace) -> int:
         streaming=not args.no_streaming,
         zenoh=zenoh_settings(args),
         record=args.record,
-        replay=args.replay,
+        replay=shipped.flight_log(args.replay) if args.replay else None,
         replay_settings=replace(
             DEFAULTS.replay,
             drone_id=DEFAULTS.replay.drone_id if "*" in args.drone else args.drone,
@@ -238,10 +243,14 @@ def run_main(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    logs.configure_from(args)
     try:
         return int(args.run(args) or 0)
     except QuadnetError as exc:
-        print(f"runtime: error: {exc}", file=sys.stderr, flush=True)
+        if getattr(args, "log_format", None) == "json":  # a log collector's stream stays JSON
+            logging.getLogger("runtime").error(f"error: {exc}")
+        else:
+            print(f"runtime: error: {exc}", file=sys.stderr, flush=True)
         return 2
     except KeyboardInterrupt:
         print("runtime: interrupted", file=sys.stderr, flush=True)

@@ -67,6 +67,15 @@ def test_runtime_usage_shows_the_subcommand_as_optional() -> None:
     assert "``" not in bench and "runtime bench:" in bench  # no reStructuredText marks
 
 
+def test_runtime_usage_line_names_every_subcommand() -> None:
+    result = python("-m", "runtime.cli", "--help")
+    usage = result.stdout.split("\n\n")[0]  # the usage block, before the description
+    (sub,) = (a for a in runtime.cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert result.returncode == 0 and len(sub.choices) >= 6
+    for name in sub.choices:
+        assert re.search(rf"\b{name}\b", usage), (name, usage)
+
+
 def hidden(*modules: str) -> str:
     """Python code that makes ``modules`` unimportable (as on the edge install), then runs trainer's main."""
     return (
@@ -131,7 +140,8 @@ def test_sigint_before_the_end_exits_130() -> None:
     finally:
         demo.kill()
         replay.kill()
-    assert "runtime: stopped by SIGINT" in demo.stderr and "summary" not in "\n".join(demo.stdout)
+    assert any(" runtime: stopped by SIGINT" in line for line in demo.stderr)
+    assert "summary" not in "\n".join(demo.stdout)
 
 
 def test_sigint_interrupts_a_trainer_command_with_130(tmp_path: Path) -> None:

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import sys
+import logging
 import threading
 from dataclasses import replace
 from pathlib import Path
 
 from runtime.core.errors import QuadnetError
 from runtime.core.protocols import DATASET_GNSS_WINDOW_S, GnssPlan, parse_outage
+from runtime.core.shipped import flight_log
 from runtime.edge.arguments import zenoh_options, zenoh_settings
 from runtime.edge.process import EXIT_UNDELIVERED, exit_status, stop_on_signals
 from runtime.edge.replay import ReplayStats, replay_log, replay_topics
@@ -137,22 +138,22 @@ def run(args: argparse.Namespace) -> int:
         give_up_late_s=args.give_up_late_s,
         gnss=gnss_plan(args),
     )
+    args.log = flight_log(args.log)  # a shipped flight by name (horizontal/path_04) after a pip install
     replay_topics(args.log)  # a bad log fails before the session opens
     plan = plan_session(zenoh_settings(args))
     stop = threading.Event()
-    say = lambda line: print(f"replay: {line}", file=sys.stderr, flush=True)  # noqa: E731
-    with stop_on_signals(stop) as caught, open_session(plan, stop, say) as session:
+    log = logging.getLogger("replay")
+    with stop_on_signals(stop) as caught, open_session(plan, stop, log.info) as session:
         if plan.listen:
             print(f"replay: listening on {', '.join(plan.listen)}", flush=True)
         stats = replay_log(session, args.log, settings, stop, drones)
     late = settings.give_up_late_s is not None and stats.max_late_s > settings.give_up_late_s
     how = "stopped" if stop.is_set() else ("gave up, behind schedule" if late else "done")
     where = f"quadnet/{drones[0]}/" if len(drones) == 1 else f"{len(drones)} drones"
-    print(
-        f"replay: {how}: {stats.published} messages of {args.log} on {where} in {stats.wall_s:.2f} s"
+    log.log(
+        logging.INFO if stats.delivered or not stats.published else logging.WARNING,
+        f"{how}: {stats.published} messages of {args.log} on {where} in {stats.wall_s:.2f} s"
         f" (at worst {stats.max_late_s * 1e3:.1f} ms behind schedule); {undelivered_text(stats)}",
-        file=sys.stderr,
-        flush=True,
     )
     if caught:
         return exit_status(caught)
