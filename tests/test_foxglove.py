@@ -146,9 +146,13 @@ def test_a_recording_shows_the_estimates_uncertainty_and_logs_its_status(recordi
         assert sphere.pose.position == loop.pose.position
         got = (sphere.pose.position.x, sphere.pose.position.y, sphere.pose.position.z)
         assert got == pytest.approx(ned_to_enu(p.north_m, p.east_m, p.down_m), abs=1e-9)
-        # without a north-east term the axes are east and north: 2 sigma across, whichever is larger first
+        # the ellipse's axes are the planar covariance's eigen-axes (the filter's north-east term included):
+        # 2 sigma across each, whichever is larger first
+        ne = p.position_cov_ne_m2 if p.HasField("position_cov_ne_m2") else 0.0
+        assert cov[1] == pytest.approx(ne)
+        eig = np.linalg.eigvalsh(np.array([[s.x**2, ne], [ne, s.y**2]]))
         axes = sorted((sphere.size.x, sphere.size.y))
-        assert axes == pytest.approx(sorted((2 * s.x, 2 * s.y))) and sphere.size.z == pytest.approx(2 * s.z)
+        assert axes == pytest.approx(sorted(2 * np.sqrt(eig))) and sphere.size.z == pytest.approx(2 * s.z)
         assert len(loop.points) >= 24 and loop.type == loop.LINE_LOOP
     logs = [Log.FromString(d) for _, _, d in rec["foxglove/log"]]
     assert logs and all(log.name == "quadnet-runtime" and log.message for log in logs)
