@@ -12,6 +12,12 @@ one reason (``runtime.edge.diagnostics.DROP_REASONS``):
 - truth: an empty or foreign payload (fields a GroundTruth does not have) is ``malformed``, a fix outside
   ``max_position_m`` is ``out_of_range``.
 
+An ``ImuBatch`` (several samples of one IMU, as columns) is checked sample by sample with the same rules,
+vectorized: a bad sample is dropped and counted by its reason, not its batch. Only what belongs to the
+batch as a whole drops it whole, counted once: its size, a payload that does not parse, another drone or IMU
+than its key, columns whose lengths disagree (``malformed``). With ``on_input`` (a recording or a live view,
+which take samples) a batch's samples go through the per-sample path one by one, with the same outcome.
+
 Message objects are reused between parses and renewed every ``_RENEW_BYTES`` parsed bytes: upb keeps every
 earlier parse's submessages in a reused message's arena, so a byte bound (with the payload bound) is what
 bounds the arena, whatever the message sizes.
@@ -25,7 +31,8 @@ from collections.abc import Callable
 from google.protobuf.message import DecodeError, Message
 from google.protobuf.unknown_fields import UnknownFieldSet
 
-from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuSample, PositionEstimate
+from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuBatch, ImuSample, PositionEstimate
+from runtime.core.batches import samples_of, well_formed
 from runtime.core.heading import yaw_from_quat_deg
 from runtime.core.topics import TRUTH_TOPIC, imu_topic
 from runtime.edge.navigator import Estimate
@@ -55,6 +62,7 @@ class Decoder:
         # Called with (topic, message) for every input the tracker used (recording).
         self.on_input = on_input
         self._imu = ImuSample()
+        self._batch = ImuBatch()
         self._truth = GroundTruth()
         self._parsed_bytes = 0
         # With on_input: copies of the samples the tracker holds for a clock jump's confirmation, per IMU
@@ -77,6 +85,7 @@ class Decoder:
     def _renew(self) -> None:
         self._parsed_bytes = 0
         self._imu = ImuSample()
+        self._batch = ImuBatch()
         self._truth = GroundTruth()
 
     def imu_payload(self, topic_imu_id: int | None, payload: bytes) -> None:
@@ -97,6 +106,10 @@ class Decoder:
         if msg.drone_id != self.drone_id:
             self.counters.malformed += 1
             return self._refused(topic_imu_id)
+        self._sample(topic_imu_id, msg)
+
+    def _sample(self, topic_imu_id: int | None, msg: ImuSample) -> None:
+        """A parsed sample of this drone: its time stamp, its values, the tracker, the recording."""
         stamp_ns = msg.timestamp_ns
         if stamp_ns > _MAX_TIMESTAMP_NS:
             self.counters.out_of_range += 1
@@ -109,6 +122,97 @@ class Decoder:
                 self.on_input(imu_topic(topic_imu_id), msg)
             else:
                 self._hand_on(topic_imu_id, msg, used)
+
+    def imu_batch_payload(self, topic_imu_id: int | None, payload: bytes) -> None:
+        """An ImuBatch's payload on an IMU's key (the live hot path of batched input)."""
+        n = len(payload)
+        if n > self.max_payload:
+            self.counters.oversize += 1
+            return self._refused(topic_imu_id)
+        self._parsed_bytes += n
+        if self._parsed_bytes >= _RENEW_BYTES:
+            self._renew()
+        msg = self._batch
+        try:
+            msg.ParseFromString(payload)
+        except DecodeError:
+            self.counters.malformed += 1
+            return self._refused(topic_imu_id)
+        self.imu_batch(topic_imu_id, msg)
+
+    def imu_batch(self, topic_imu_id: int | None, msg: ImuBatch) -> int:
+        """A parsed batch: every sample checked as ``imu_message`` checks an ImuSample (the same rules in the
+        same order: time stamp, orientation, acc and gyr; a bad one counted by its reason), the good ones to
+        the tracker in one call. Returns how many samples the tracker used.
+
+        The columns are read once each into lists and checked in one loop: for a publisher's 3-8 samples a
+        numpy array per column costs more than the checks (measured: 3.7 vs 7.5 us per sample at 3, 1.4
+        vs 2.3 at 12; numpy is ahead only past about 40 samples)."""
+        counters = self.counters
+        if (
+            topic_imu_id is None
+            or msg.drone_id != self.drone_id
+            or msg.imu_id != topic_imu_id
+            or not well_formed(msg)
+        ):
+            counters.malformed += 1
+            self._refused(topic_imu_id)
+            return 0
+        if self.on_input is not None:  # a recording takes samples: the per-sample path, one by one
+            before = counters.imu_samples
+            for sample in samples_of(msg):
+                self._sample(topic_imu_id, sample)
+            return counters.imu_samples - before
+        raw, stamps = list(msg.sensor_time_us), list(msg.timestamp_ns)
+        acc, gyr = list(msg.acc), list(msg.gyr)
+        euler = list(msg.euler_deg)
+        quat = None if euler else list(msg.quat)
+        max_acc2, max_gyr2, max_angle2 = self.max_acc2, self.max_gyr2, self.max_angle2
+        min_quat2, max_quat2 = self.min_quat2, self.max_quat2
+        rows: list[list[float]] = []
+        kept: list[int] | None = None  # the indices of the good samples, once one is bad
+        yaw = math.nan
+        for i, stamp in enumerate(stamps):
+            j = 3 * i
+            ax, ay, az = acc[j], acc[j + 1], acc[j + 2]
+            gx, gy, gz = gyr[j], gyr[j + 1], gyr[j + 2]
+            ok = stamp <= _MAX_TIMESTAMP_NS
+            if euler:
+                ex, ey, yaw = euler[j], euler[j + 1], euler[j + 2]
+                orientation_ok = ex * ex + ey * ey + yaw * yaw <= max_angle2
+            elif quat:
+                k = 4 * i
+                qw, qx, qy, qz = quat[k], quat[k + 1], quat[k + 2], quat[k + 3]
+                orientation_ok = min_quat2 <= qw * qw + qx * qx + qy * qy + qz * qz <= max_quat2
+                if orientation_ok:
+                    yaw = yaw_from_quat_deg(qw, qx, qy, qz)
+            else:
+                orientation_ok = True
+            if (
+                ok
+                and orientation_ok
+                and ax * ax + ay * ay + az * az <= max_acc2
+                and gx * gx + gy * gy + gz * gz <= max_gyr2
+            ):
+                rows.append([ax, ay, az, gx, gy, gz, yaw])
+                if kept is not None:
+                    kept.append(i)
+                continue
+            if kept is None:
+                kept = list(range(i))
+            if not ok:  # the single-sample path's order of reasons
+                counters.out_of_range += 1
+            elif not orientation_ok:
+                self._bad(*(euler[j : j + 3] if euler else quat[4 * i : 4 * i + 4]))  # type: ignore[index]
+            else:
+                self._bad(ax, ay, az, gx, gy, gz)
+        if kept is not None:
+            raw = [raw[k] for k in kept]
+            stamps = [stamps[k] for k in kept]
+        used = self.tracker.add_imu_batch(topic_imu_id, raw, stamps, rows) if rows else 0
+        if not used:
+            self._refused(topic_imu_id)
+        return used
 
     def _refused(self, topic_imu_id: int | None) -> None:
         """A sample on an IMU's key that the tracker did not take: the tracker flags an IMU whose every

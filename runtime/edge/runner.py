@@ -12,6 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from proto.quadnet.v1.messages_pb2 import ImuBatch, ImuSample
+from runtime.core.batches import BatchSettings, batched
 from runtime.core.errors import QuadnetError
 from runtime.core.manifest import ANY_TRAJECTORY, TRAJECTORIES
 from runtime.core.scoring import Summary, evaluate
@@ -104,29 +106,56 @@ def run_log_detailed(
     precision: str = "float32",
     look_ahead: LookAhead | None = None,
     model: str | None = None,
+    batches: BatchSettings | None = None,
 ) -> RunResult:
     """Every epoch's estimate of a flight log (``models``: a loaded ModelSet, or the models directory and
-    ``model`` the path to load from it: None the runtime's default)."""
+    ``model`` the path to load from it: None the runtime's default). ``batches``: the IMU samples in
+    ImuBatches as ``runtime replay`` publishes them (None: one ImuSample per message)."""
     meta = read_flight_meta(log_path)
     if not isinstance(models, ModelSet):
         models = load_models(models, trajectory_of(meta), precision, model=model)
     settings = settings or settings_for_log(meta, mode=mode, heading=heading)
     pipeline = OfflinePipeline(settings, models, look_ahead)
     decoder = pipeline.decoder
-    # As a replay stamps an imported flight's fixes (runtime.edge.replay): on the sensor clock.
-    imported = "recorded_by" not in meta
-    offset_s = float(meta.get("imu_to_truth_offset_s", 0.0))
-    for message in iter_messages(log_path):
-        if message.topic == TRUTH_TOPIC:
-            sensor_us = truth_sensor_time_us(message.log_time_ns, offset_s) if imported else None
-            decoder.truth_message(message.message, sensor_us)
+    for topic, item in log_inputs(log_path, meta, settings.drone_id, batches):
+        if topic == TRUTH_TOPIC:
+            decoder.truth_message(*item)
         else:
-            imu_id = imu_id_from_topic(message.topic)
-            if imu_id is not None:
-                decoder.imu_message(imu_id, message.message, stamp_ns=message.log_time_ns)
+            imu_id = imu_id_from_topic(topic)
+            if imu_id is None:
+                continue
+            if isinstance(item, ImuBatch):
+                decoder.imu_batch(imu_id, item)
+            else:
+                decoder.imu_message(imu_id, item, stamp_ns=item.timestamp_ns)
         pipeline.drain()
     pipeline.flush()
     return RunResult(pipeline.estimates, pipeline.counters, settings, models)
+
+
+def log_inputs(
+    log_path: str | Path, meta: dict, drone_id: str, batches: BatchSettings | None = None
+) -> list[tuple[str, object]]:
+    """A flight log's inputs as a replay publishes them, in order: ("truth", (fix, its sensor time or
+    None)) and ("imu/K", ImuSample), stamped with their log times (as a replay at real time stamps them);
+    with ``batches`` the samples in ImuBatches where the replay's batching ends them (an untimed fix after
+    every pending batch: the runtime places it on arrival)."""
+    imported = "recorded_by" not in meta  # as a replay stamps an imported flight's fixes: on the sensor clock
+    offset_s = float(meta.get("imu_to_truth_offset_s", 0.0))
+    stream: list[tuple[str, object, int]] = []
+    for message in iter_messages(log_path):
+        msg = message.message
+        if message.topic == TRUTH_TOPIC:
+            sensor_us = truth_sensor_time_us(message.log_time_ns, offset_s) if imported else None
+            stream.append((message.topic, (msg, sensor_us), message.log_time_ns))
+        elif imu_id_from_topic(message.topic) is not None:
+            sample = ImuSample.FromString(msg.SerializeToString())  # (a log's own schema's class)
+            sample.timestamp_ns = message.log_time_ns
+            sample.drone_id = drone_id
+            stream.append((message.topic, sample, message.log_time_ns))
+    if batches is None:
+        return [(topic, item) for topic, item, _ in stream]
+    return batched(stream, batches, flush_before=lambda topic, item: item[1] is None)  # type: ignore[index]
 
 
 def summarize(log_path: str | Path, result: RunResult) -> Summary:

@@ -208,6 +208,84 @@ class Tracker:
             return True
         return False
 
+    def add_imu_batch(
+        self, imu_id: int, raw_us: list[int], stamps_ns: list[int], values: list[list[float]]
+    ) -> int:
+        """Consecutive samples of one IMU (counter readings, stamps, and per sample [acc x y z m/s^2, gyr
+        x y z deg/s, the sensor's ENU yaw or NaN]), their values already checked; returns how many went
+        into the IMU's history.
+
+        Exactly ``add_imu`` of each sample in turn (the same clocks, holds, closes and windows): the IMU's
+        next samples are taken in one go, a few integer operations each and one list extension for all,
+        up to the first that does more than that (it reaches the window's second-to-last or last grid
+        time, steps the clock other than by the usual few milliseconds, or would fill the staging), which
+        goes ``add_imu``'s way; so does every sample of an IMU that is new, silent or holding a clock
+        jump. (Plain lists, not numpy: a publisher's batch is 3-8 samples, where numpy's cost per call is
+        more than the work; measured in the README, "Benchmarks".)"""
+        n = len(raw_us)
+        used = i = 0
+        while i < n:
+            j = self._bulk(imu_id, raw_us, stamps_ns, values, i)
+            if j > i:
+                used += j - i
+                i = j
+                continue
+            used += self.add_imu(imu_id, raw_us[i], stamps_ns[i], *values[i])
+            i += 1
+        return used
+
+    def _bulk(
+        self, imu_id: int, raw_us: list[int], stamps_ns: list[int], values: list[list[float]], i: int
+    ) -> int:
+        """From sample ``i`` on, the IMU's next samples that change nothing but the counters, the clock and
+        the staging, taken at once; returns the index after the last one taken (``i``: none)."""
+        imu = self._imus.get(imu_id)
+        if imu is None or imu.silent or self._pending_truth:
+            return i
+        clock = imu.clock
+        last = clock.raw_us
+        if last is None or clock.held or self._leader_t_s >= self._last_grid_s:
+            return i
+        origin = self._clocks.origin_us
+        assert origin is not None
+        limit = self._last_grid_s
+        if imu.prefix_epoch != self._epoch and self.look_ahead.enabled and not self._ahrs:
+            limit = min(limit, self._prefix_s)  # the sample that reaches it builds the window's prefix
+        staged_t = imu.staged_t
+        # The sample that fills the staging commits it: add_imu's.
+        end = min(len(raw_us), i + STAGE_LIMIT - 1 - len(staged_t))
+        t_us, t_s = clock.t_us, imu.last_t_s
+        j = i
+        while j < end:
+            raw = raw_us[j]
+            step = (raw - last + HALF_WRAP_US) % WRAP_US - HALF_WRAP_US
+            if not 0 < step <= NEXT_STEP_US:
+                break
+            t_next = t_us + step
+            t_s_next = (t_next - origin) / 1e6
+            if t_s_next >= limit:
+                break
+            staged_t.append(t_next)
+            last, t_us, t_s = raw, t_next, t_s_next
+            j += 1
+        m = j - i
+        if not m:
+            return i
+        imu.staged_stamp.extend(stamps_ns[i:j])
+        imu.staged_values.extend(values[i:j])
+        clocks = self._clocks
+        clocks.received = received = clocks.received + m
+        clock.raw_us = last
+        clock.t_us = t_us
+        clock.seen_at = received
+        if t_us > clocks.leader_us:
+            clocks.leader_us = t_us
+        self.counters.imu_samples += m
+        imu.last_t_s = t_s
+        if t_s > self._leader_t_s:
+            self._leader_t_s = t_s
+        return j
+
     def _use(self, imu: ImuState, t_us: int, stamp_ns: int, values: tuple[float, ...]) -> None:
         origin = self._clocks.origin_us
         assert origin is not None

@@ -1,5 +1,8 @@
 """The worker thread: the only thread that touches the drones' pipelines.
 
+An IMU key's message is an ``ImuBatch`` where its Zenoh encoding's schema says ``quadnet.v1.ImuBatch``, and
+an ``ImuSample`` otherwise (``runtime.edge.codec`` checks either).
+
     Zenoh FIFO --batch--> route each sample to its drone (decoder -> tracker) --> the fleet's outbox -->
     Inference.run (all drones, one call per model) --> each drone's navigator --> publish, record, print
 
@@ -18,18 +21,20 @@ from collections.abc import Callable
 
 import zenoh
 
-from proto.quadnet.v1.messages_pb2 import DroneStatus
+from proto.quadnet.v1.messages_pb2 import DroneStatus, ImuBatch
 from runtime.edge.codec import to_message
 from runtime.edge.fleet import Drone, Fleet, Kind
 from runtime.edge.inference import Inference
 from runtime.edge.navigator import Estimate
 from runtime.edge.settings import ServiceSettings
 from runtime.edge.taps import Taps
-from runtime.edge.transport import Inbound
+from runtime.edge.transport import Inbound, encoding_of
 
 FLUSH = "flush"
 STOP = "stop"
 TICK = "tick"  # the main thread's, twice a second: status of silent drones, eviction of idle ones
+# An IMU key's message is an ImuBatch when its encoding's schema says so, else an ImuSample (the contract).
+BATCH_ENCODING = encoding_of(ImuBatch)
 
 
 class Worker(threading.Thread):
@@ -86,6 +91,7 @@ class Worker(threading.Thread):
         imu_kind, truth_kind, other_kind, wake_kind = Kind.IMU, Kind.TRUTH, Kind.OTHER, Kind.WAKE
         token = self.inbound.token
         look_ahead = self.fleet.look_ahead
+        batch_encoding = BATCH_ENCODING
         while True:
             try:
                 sample = recv()
@@ -102,7 +108,10 @@ class Worker(threading.Thread):
                 if drone is not None:
                     drone.last_input_s = now_s
                     if kind is imu_kind:
-                        drone.decoder.imu_payload(imu_id, sample.payload.to_bytes())
+                        if sample.encoding == batch_encoding:
+                            drone.decoder.imu_batch_payload(imu_id, sample.payload.to_bytes())
+                        else:
+                            drone.decoder.imu_payload(imu_id, sample.payload.to_bytes())
                     elif kind is truth_kind:
                         drone.decoder.truth_payload(sample.payload.to_bytes())
                     elif kind is other_kind:

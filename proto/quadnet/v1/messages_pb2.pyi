@@ -313,3 +313,27 @@ class MavlinkStatus(_message.Message):
     detail: str
     poses_between_sent: int
     def __init__(self, drone_id: _Optional[str] = ..., timestamp_ns: _Optional[int] = ..., state: _Optional[str] = ..., connection: _Optional[str] = ..., autopilot_system_id: _Optional[int] = ..., autopilot_component_id: _Optional[int] = ..., autopilot: _Optional[str] = ..., heartbeat_age_s: _Optional[float] = ..., reconnects: _Optional[int] = ..., fixes_received: _Optional[int] = ..., fixes_published: _Optional[int] = ..., fixes_dropped: _Optional[_Mapping[str, int]] = ..., estimates_received: _Optional[int] = ..., estimates_sent: _Optional[int] = ..., estimates_dropped: _Optional[_Mapping[str, int]] = ..., bad_data: _Optional[int] = ..., foreign_messages: _Optional[int] = ..., home_latitude_deg: _Optional[float] = ..., home_longitude_deg: _Optional[float] = ..., home_altitude_msl_m: _Optional[float] = ..., output: _Optional[str] = ..., reset_counter: _Optional[int] = ..., detail: _Optional[str] = ..., poses_between_sent: _Optional[int] = ...) -> None: ...
+
+class ImuBatch(_message.Message):
+    __slots__ = ("drone_id", "imu_id", "timestamp_ns", "sensor_time_us", "packet_counter", "acc", "gyr", "euler_deg", "quat", "mag")
+    DRONE_ID_FIELD_NUMBER: _ClassVar[int]
+    IMU_ID_FIELD_NUMBER: _ClassVar[int]
+    TIMESTAMP_NS_FIELD_NUMBER: _ClassVar[int]
+    SENSOR_TIME_US_FIELD_NUMBER: _ClassVar[int]
+    PACKET_COUNTER_FIELD_NUMBER: _ClassVar[int]
+    ACC_FIELD_NUMBER: _ClassVar[int]
+    GYR_FIELD_NUMBER: _ClassVar[int]
+    EULER_DEG_FIELD_NUMBER: _ClassVar[int]
+    QUAT_FIELD_NUMBER: _ClassVar[int]
+    MAG_FIELD_NUMBER: _ClassVar[int]
+    drone_id: str
+    imu_id: int
+    timestamp_ns: _containers.RepeatedScalarFieldContainer[int]
+    sensor_time_us: _containers.RepeatedScalarFieldContainer[int]
+    packet_counter: _containers.RepeatedScalarFieldContainer[int]
+    acc: _containers.RepeatedScalarFieldContainer[float]
+    gyr: _containers.RepeatedScalarFieldContainer[float]
+    euler_deg: _containers.RepeatedScalarFieldContainer[float]
+    quat: _containers.RepeatedScalarFieldContainer[float]
+    mag: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, drone_id: _Optional[str] = ..., imu_id: _Optional[int] = ..., timestamp_ns: _Optional[_Iterable[int]] = ..., sensor_time_us: _Optional[_Iterable[int]] = ..., packet_counter: _Optional[_Iterable[int]] = ..., acc: _Optional[_Iterable[float]] = ..., gyr: _Optional[_Iterable[float]] = ..., euler_deg: _Optional[_Iterable[float]] = ..., quat: _Optional[_Iterable[float]] = ..., mag: _Optional[_Iterable[float]] = ...) -> None: ...
