@@ -43,7 +43,7 @@ COMMAND_MODULES = (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from runtime.edge.replay_command import add_speed_options
+    from runtime.edge.replay_command import add_replay_options
 
     parser = argparse.ArgumentParser(
         prog="runtime",
@@ -181,7 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="LOG.mcap",
         help="replay this flight log in the same process, then print the summary against truth",
     )
-    add_speed_options(parser)
+    add_replay_options(parser)
     zenoh_options(parser)
     parser.set_defaults(run=run_main)
     # prog: the subcommands' usage starts "runtime NAME", not with the custom usage above.
@@ -214,6 +214,8 @@ def run_main(args: argparse.Namespace) -> int:
             drone_id=DEFAULTS.replay.drone_id if "*" in args.drone else args.drone,
             speed=args.speed,
             max_speed=args.max_speed,
+            single_samples=args.single_samples,
+            batch_max_age_s=args.batch_ms / 1e3,
         ),
         quiet=args.quiet,
         diagnostics=args.diagnostics,

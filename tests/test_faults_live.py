@@ -4,6 +4,7 @@ overwritten), Zenoh config files (safe defaults kept), recordings under a flood 
 
 from __future__ import annotations
 
+import re
 import signal
 import threading
 import time
@@ -265,7 +266,9 @@ def test_c2_a_replay_says_what_it_could_not_deliver_and_a_stopped_one_is_not_don
     log = str(need_flight(HORIZONTAL_04))
     nobody = Proc(["replay", log, "--max", "--wait-s", "0.2", "--listen", endpoint(free_port())])
     assert nobody.wait(60) == 1, nobody.output()
-    assert "not delivered: 19603 with no matching subscriber" in nobody.stderr[-1], nobody.stderr
+    published = re.search(r"replay: done: (\d+) messages", nobody.stderr[-1])
+    assert published and int(published[1]) > 3000, nobody.stderr  # IMU samples in batches, and the fixes
+    assert f"not delivered: {published[1]} with no matching subscriber" in nobody.stderr[-1], nobody.stderr
     assert nobody.stderr[-1].endswith("nothing delivered")
     port = free_port()
     listening = plan_session(ZenohSettings(listen=(endpoint(port),)))

@@ -99,8 +99,9 @@ class Pipeline:
     recording: Path | None
 
 
-def run_pipeline(mode: str, tmp: Path, record: bool, intruder: bool) -> Pipeline:
-    """replay process -> runtime process -> this process's subscriber, the whole flight at --max."""
+def run_pipeline(mode: str, tmp: Path, record: bool, intruder: bool, *replay_args: str) -> Pipeline:
+    """replay process -> runtime process -> this process's subscriber, the whole flight at --max (the
+    replay's default input, ImuBatch messages, unless ``replay_args`` say ``--single-samples``)."""
     flight = need_flight(HORIZONTAL_04)
     n_expected = len(offline(mode))
     runtime_port = free_port()
@@ -127,7 +128,7 @@ def run_pipeline(mode: str, tmp: Path, record: bool, intruder: bool) -> Pipeline
                         ]
                     )
                 )
-            replay = Proc(["replay", str(flight), "--max", "--connect", endpoint(runtime_port)])
+            replay = Proc(["replay", str(flight), "--max", *replay_args, "--connect", endpoint(runtime_port)])
             assert replay.wait(60) == 0, replay.output()
             for other in others:  # nobody subscribes to the intruder's keys: it says so, exit 1
                 assert other.wait(60) == 1, other.output()
@@ -180,8 +181,9 @@ def test_replay_runtime_subscriber_rda(rda_run: Pipeline) -> None:
     check_against_offline(rda_run, "rda")
 
 
-def test_replay_runtime_subscriber_ara(tmp_path: Path) -> None:
-    check_against_offline(run_pipeline("ara", tmp_path, record=False, intruder=False), "ara")
+def test_replay_runtime_subscriber_ara_single_samples(tmp_path: Path) -> None:
+    """The contract's other input kind, one ImuSample per message: the same estimates."""
+    check_against_offline(run_pipeline("ara", tmp_path, False, False, "--single-samples"), "ara")
 
 
 def as_estimate(msg: PositionEstimate) -> Estimate:

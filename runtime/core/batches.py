@@ -6,7 +6,8 @@ A batch is a latency trade: its samples wait for its last one. So a batch ends
 - at ``max_samples`` samples, or once its samples' ImuSample sizes add up to ``max_bytes`` less 128 (a
   batch is smaller than its samples were: every batch fits the runtime's default ``--max-payload-bytes``);
 - ``max_age_s`` after its first sample on the publisher's own clock (a replay's schedule, a bridge's
-  arrival clock): an IMU that goes quiet never holds its last samples back longer than that;
+  arrival clock; before its next sample would make it older): an IMU that goes quiet never holds its last
+  samples back longer than that;
 - right after the sample that reaches an epoch's second-to-last grid time, and after the one that reaches
   its last: the runtime builds an epoch's window ahead on the first of them and closes the epoch on the
   second (``runtime.edge.tracker``), so neither waits for a batch to fill. The grid is the runtime's: epoch
@@ -224,7 +225,8 @@ def batched(
             out.append((topic, batch_of(samples)))
         policy.ended(topic)
 
-    for topic, msg, now_ns in stream:
+    items = list(stream)
+    for j, (topic, msg, now_ns) in enumerate(items):
         for key in policy.expired(now_ns):
             flush(str(key))
         if not isinstance(msg, ImuSample):
@@ -239,6 +241,10 @@ def batched(
         pending.setdefault(topic, []).append(msg)
         if policy.add(topic, msg.sensor_time_us, now_ns, msg.ByteSize()):
             flush(topic)
+        next_ns = items[j + 1][2] if j + 1 < len(items) else None
+        if next_ns is not None and next_ns != now_ns:  # as a publisher's clock: due before the next tick
+            for key in policy.expired(next_ns):
+                flush(str(key))
     for key in sorted(pending, key=lambda k: policy._since_ns.get(k, 0)):
         flush(key)
     return out

@@ -1,8 +1,11 @@
 """``runtime replay LOG.mcap``: a flight log published on Zenoh with its recorded timing.
 
 Each ``imu/K`` message goes to ``quadnet/{drone}/imu/K`` and ``truth`` to ``quadnet/{drone}/truth``, with
-``timestamp_ns`` stamped at publish (``time.time_ns()``) and congestion control BLOCK. ``--speed X`` plays X
-times faster; ``--max`` as fast as the subscriber keeps up: it listens to the runtime's
+``timestamp_ns`` stamped at publish (``time.time_ns()``) and congestion control BLOCK. The IMU samples go
+out in ``ImuBatch`` messages (``runtime.core.batches``: up to 50 ms of one IMU's samples on the replay's
+schedule, a batch ended right after the samples that reach an epoch's last two grid times, and before a
+truth fix the runtime places on arrival), or with ``single_samples`` one ``ImuSample`` per message.
+``--speed X`` plays X times faster; ``--max`` as fast as the subscriber keeps up: it listens to the runtime's
 ``quadnet/*/position`` and holds back while more than ``max_backlog_messages`` published samples of a
 drone are not yet covered by an estimate (the estimate's ``window_end_ns`` is the stamp this replay gave
 its last sample), falling back to full speed when no estimate makes progress (nobody computes positions).
@@ -29,13 +32,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
 import zenoh
 from google.protobuf.message import DecodeError
 
-from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuSample, PositionEstimate
+from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuBatch, ImuSample, PositionEstimate
+from runtime.core.batches import BatchSettings
 from runtime.core.errors import QuadnetError
-from runtime.core.timebase import truth_sensor_time_us
+from runtime.core.timebase import truth_sensor_time_us, unwrap_us
 from runtime.core.topics import POSITION_TOPIC, TRUTH_TOPIC, imu_id_from_topic, key, schema_name
+from runtime.core.windows import DEFAULT_WINDOW, WindowSpec
 from runtime.edge.settings import ReplaySettings
 from runtime.edge.transport import proto_publisher
 from runtime.flightlog import iter_messages, read_flight_meta, topic_summary
@@ -117,11 +123,19 @@ class _Script:
     sensor_time_us: list[int]
     group_end: list[int]  # for the first message of each run sharing a log time: where the run ends
     loop_ns: int  # a loop's length: the log's span plus one IMU sample period
+    # An IMU message's columns as an ImuBatch of that one sample but its times (b"" for a fix): a batch is
+    # their concatenation and one small message of the ids and times, since a protobuf parser appends
+    # every occurrence of a repeated field (packed or not) to it.
+    columns: list[bytes]
+    # What samples sharing a batch must share: (imu_id, has euler, quat, mag); None for a fix.
+    shape: list[tuple | None]
 
     @classmethod
     def load(cls, log_path: str | Path, topics: list[str]) -> _Script:
         index = {t: i for i, t in enumerate(topics)}
         topic_index, log_time_ns, base, sensor_time_us = [], [], [], []
+        columns: list[bytes] = []
+        shape: list[tuple | None] = []
         imu_times: list[int] = []
         meta = read_flight_meta(log_path)
         # An imported flight's log time is its sensor clock; a recording's is arrival.
@@ -138,7 +152,12 @@ class _Script:
                     sensor_time_us.append(truth_sensor_time_us(message.log_time_ns, offset_s))
                 else:
                     sensor_time_us.append(-1)
+                columns.append(b"")
+                shape.append(None)
             else:
+                cols, has = _columns(msg)
+                columns.append(cols)
+                shape.append((int(msg.imu_id), *has))
                 sensor_time_us.append(int(msg.sensor_time_us))
                 msg.sensor_time_us = 0
                 msg.drone_id = ""
@@ -156,7 +175,58 @@ class _Script:
             if j + 1 < len(log_time_ns) and log_time_ns[j + 1] != log_time_ns[j]:
                 end = j + 1
             group_end[j] = end
-        return cls(topics, topic_index, log_time_ns, base, sensor_time_us, group_end, loop_ns)
+        return cls(topics, topic_index, log_time_ns, base, sensor_time_us, group_end, loop_ns, columns, shape)
+
+
+def _grid_ends(script: _Script, loop: int, spec: WindowSpec) -> list[bool]:
+    """Which IMU messages of loop ``loop`` end their batch by the grid rule (runtime.core.batches): per
+    IMU, the first sample at or past each epoch's second-to-last and last grid time, on the runtime's
+    time base (from the replay's first sample, which goes out alone)."""
+    imu = [j for j, sh in enumerate(script.shape) if sh is not None]
+    ends = [False] * len(script.base)
+    if not imu:
+        return ends
+    t_us = unwrap_us(np.array([script.sensor_time_us[j] for j in imu], np.int64))
+    t_s = (t_us + loop * (script.loop_ns // 1000) - int(t_us[0])) / 1e6
+    if loop == 0:
+        ends[imu[0]] = True
+    epochs = np.arange(int(max(t_s.max(), 0.0) // spec.window_s) + 2)
+    starts = epochs * spec.window_s
+    marks = np.sort(
+        np.concatenate(
+            [
+                starts + (spec.window_samples - 2) / spec.sample_rate_hz,
+                starts + (spec.window_samples - 1) / spec.sample_rate_hz,
+            ]
+        )
+    )
+    index = np.asarray(imu)
+    for topic in set(script.topic_index[j] for j in imu):
+        mine = np.flatnonzero(np.asarray([script.topic_index[j] == topic for j in imu]))
+        times = t_s[mine]
+        if times.size > 1 and np.any(np.diff(times) < 0):
+            continue  # not in time order: the size and age limits alone
+        first = np.searchsorted(times, marks, side="left")
+        for j in index[mine[first[first < times.size]]].tolist():
+            ends[j] = True
+    return ends
+
+
+def _columns(msg: ImuSample) -> tuple[bytes, tuple[bool, bool, bool]]:
+    """One sample's ImuBatch columns (all but the ids and times), and which optional ones it has."""
+    has = tuple(msg.HasField(name) for name in ("euler_deg", "quat", "mag"))
+    batch = ImuBatch(
+        packet_counter=[msg.packet_counter],
+        acc=[msg.acc.x, msg.acc.y, msg.acc.z],
+        gyr=[msg.gyr.x, msg.gyr.y, msg.gyr.z],
+    )
+    if has[0]:
+        batch.euler_deg.extend([msg.euler_deg.x, msg.euler_deg.y, msg.euler_deg.z])
+    if has[1]:
+        batch.quat.extend([msg.quat.w, msg.quat.x, msg.quat.y, msg.quat.z])
+    if has[2]:
+        batch.mag.extend([msg.mag.x, msg.mag.y, msg.mag.z])
+    return batch.SerializeToString(), has  # type: ignore[return-value]
 
 
 def replay_log(
@@ -175,12 +245,13 @@ def replay_log(
     topics = replay_topics(log_path)
     script = _Script.load(log_path, topics)
     truth = topics.index(TRUTH_TOPIC) if TRUTH_TOPIC in topics else -1
+    imu_type = ImuSample if settings.single_samples else ImuBatch
     publishers = [
         [
             proto_publisher(
                 session,
                 session.declare_keyexpr(key(d, t)),
-                GroundTruth if t == TRUTH_TOPIC else ImuSample,
+                GroundTruth if t == TRUTH_TOPIC else imu_type,
             )
             for t in topics
         ]
@@ -289,6 +360,34 @@ def _play(
     loop_ns, loop_us = script.loop_ns, script.loop_ns // 1000
     base, topic_index, sensor_us = script.base, script.topic_index, script.sensor_time_us
     time_ns, wrap = time.time_ns, 1 << 32
+    batches = None
+    if not settings.single_samples:
+        batch_settings = BatchSettings(max_age_s=settings.batch_max_age_s)
+        batches = [
+            _Batches(
+                script,
+                k,
+                drones[k],
+                publishers[k],
+                counts[k],
+                matched[k],
+                lost,
+                truth,
+                pending[k] if flow_control else None,
+                batch_settings,
+            )
+            for k in range(len(drones))
+        ]
+    grid_ends: dict[int, list[bool]] = {}
+
+    def ends_of(loop: int) -> list[bool]:
+        got = grid_ends.get(loop)
+        if got is None:
+            if len(grid_ends) >= 4:  # staggered drones play a loop or two apart at most
+                del grid_ends[min(grid_ends)]
+            got = grid_ends[loop] = _grid_ends(script, loop, DEFAULT_WINDOW)
+        return got
+
     while heap and not stop.is_set():
         due, k, i, loop = heap[0]
         if timed:
@@ -307,6 +406,21 @@ def _play(
         pubs, count, drone_suffix, shift_us = publishers[k], counts[k], suffix[k], loop * loop_us
         live = matched[k]
         end = group_end[i]
+        if batches is not None:
+            now = offsets[i] + loop * loop_ns
+            batch = batches[k]
+            batch.play(i, end, now, shift_us, ends_of(loop))
+            i = end
+            if i == n:
+                i, loop = 0, loop + 1
+            offset = offsets[i] + loop * loop_ns
+            batch.expire(offset)  # due before the drone's next tick
+            if (limit_ns is None and loop > 0) or (limit_ns is not None and offset >= limit_ns):
+                batches[k].flush_all()
+                heapq.heappop(heap)
+            else:
+                heapq.heapreplace(heap, (start_ns + k * stagger_ns + int(offset / speed), k, i, loop))
+            continue
         for j in range(i, end):
             stamp = time_ns()
             topic = topic_index[j]
@@ -338,6 +452,118 @@ def _play(
         else:
             heapq.heapreplace(heap, (start_ns + k * stagger_ns + int(offset / speed), k, i, loop))
     return flow_waits, max_late_ns
+
+
+class _Batches:
+    """One drone's IMU samples in batches (``runtime.core.batches``' rule, on the replay's schedule): each
+    topic's pending samples, published as one ImuBatch when the rule ends it; the fixes in between."""
+
+    def __init__(
+        self,
+        script: _Script,
+        k: int,
+        drone: str,
+        publishers: list[zenoh.Publisher],
+        count: list[int],
+        live: list[bool],
+        lost: list[int],
+        truth: int,
+        flow: collections.deque[int] | None,
+        settings: BatchSettings,
+    ) -> None:
+        self.script, self.drone, self.publishers = script, drone, publishers
+        self.count, self.live, self.lost, self.truth, self.flow = count, live, lost, truth, flow
+        topics = len(script.topics)
+        self.items: list[list[int]] = [[] for _ in range(topics)]  # pending messages per topic
+        self.times: list[list[int]] = [[] for _ in range(topics)]  # their sensor times (wrapped)
+        self.since = [0] * topics  # the pending batch's first sample's schedule time (log ns)
+        self.bytes = [0] * topics
+        self.max_samples, self.max_bytes = settings.max_samples, settings.max_bytes - 128
+        self.max_age_ns = round(settings.max_age_s * 1e9)
+        self._truth_stamp = GroundTruth()
+
+    def expire(self, now_ns: int) -> None:
+        """Publish the batches that are ``max_age_s`` old at ``now_ns`` on the schedule."""
+        items, since, limit = self.items, self.since, now_ns - self.max_age_ns
+        for t in sorted((t for t, p in enumerate(items) if p and since[t] <= limit), key=since.__getitem__):
+            self.flush(t)
+
+    def play(self, i: int, end: int, now_ns: int, shift_us: int, ends: list[bool]) -> None:
+        """The messages [i, end) of one log time, ``now_ns`` on the schedule."""
+        items, times, since = self.items, self.times, self.since
+        self.expire(now_ns)
+        script = self.script
+        topic_index, sensor_us, base, shape = (
+            script.topic_index,
+            script.sensor_time_us,
+            script.base,
+            script.shape,
+        )
+        for j in range(i, end):
+            t = topic_index[j]
+            if t == self.truth:
+                if sensor_us[j] < 0:  # placed on arrival: after every sample before it, as one by one
+                    self.flush_all()
+                self._put_truth(j, shift_us)
+                continue
+            pending = items[t]
+            if pending and shape[pending[0]] != shape[j]:
+                self.flush(t)
+            if not pending:
+                since[t] = now_ns
+            pending.append(j)
+            times[t].append((sensor_us[j] + shift_us) % _WRAP)
+            self.bytes[t] += len(base[j]) + 24
+            if ends[j] or len(pending) >= self.max_samples or self.bytes[t] >= self.max_bytes:
+                self.flush(t)
+
+    def flush(self, t: int) -> None:
+        pending = self.items[t]
+        if not pending:
+            return
+        script = self.script
+        stamp = time.time_ns()
+        head = ImuBatch(
+            drone_id=self.drone,
+            imu_id=script.shape[pending[0]][0],  # type: ignore[index]
+            timestamp_ns=[stamp] * len(pending),
+            sensor_time_us=self.times[t],
+        )
+        columns = script.columns
+        payload = b"".join([columns[j] for j in pending]) + head.SerializeToString()
+        self._put(t, payload)
+        if self.flow is not None:
+            self.flow.append(stamp)
+        pending.clear()
+        self.times[t] = []
+        self.bytes[t] = 0
+
+    def flush_all(self) -> None:
+        for t in sorted((t for t, p in enumerate(self.items) if p), key=lambda t: self.since[t]):
+            self.flush(t)
+
+    def _put_truth(self, j: int, shift_us: int) -> None:
+        stamp = self._truth_stamp
+        stamp.timestamp_ns = time.time_ns()
+        us = self.script.sensor_time_us[j]
+        if us >= 0:
+            stamp.sensor_time_us = (us + shift_us) % _WRAP
+        else:
+            stamp.ClearField("sensor_time_us")
+        self._put(self.truth, self.script.base[j] + stamp.SerializeToString())
+
+    def _put(self, t: int, payload: bytes) -> None:
+        try:
+            self.publishers[t].put(payload)
+        except zenoh.ZError:
+            self.lost[1] += 1
+        else:
+            if not self.live[t]:
+                self.lost[0] += 1
+        self.count[t] += 1
+
+
+_WRAP = 1 << 32
 
 
 def _hold_back(

@@ -15,7 +15,8 @@ from runtime.edge.settings import DEFAULTS
 from runtime.edge.transport import open_session, plan_session
 
 
-def add_speed_options(parser: argparse.ArgumentParser) -> None:
+def add_replay_options(parser: argparse.ArgumentParser) -> None:
+    """How a replay plays (--speed / --max) and how it sends the IMU samples (batches or single)."""
     speed = parser.add_mutually_exclusive_group()
     speed.add_argument(
         "--speed",
@@ -26,6 +27,20 @@ def add_speed_options(parser: argparse.ArgumentParser) -> None:
     )
     speed.add_argument(
         "--max", action="store_true", dest="max_speed", help="as fast as the subscriber keeps up"
+    )
+    parser.add_argument(
+        "--single-samples",
+        action="store_true",
+        help="publish each IMU sample in its own ImuSample message (default: ImuBatch messages of up to "
+        "--batch-ms of one IMU's samples, ended right after the samples that reach an epoch's end, so that "
+        "no epoch waits for a batch)",
+    )
+    parser.add_argument(
+        "--batch-ms",
+        type=float,
+        default=DEFAULTS.replay.batch_max_age_s * 1e3,
+        metavar="MS",
+        help="a batch holds at most MS milliseconds of one IMU's samples (default %(default)g; at most 8)",
     )
 
 
@@ -46,7 +61,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="ID",
         help=f"drone id in the key expressions (repeatable; default {DEFAULTS.replay.drone_id})",
     )
-    add_speed_options(parser)
+    add_replay_options(parser)
     parser.add_argument(
         "--stagger-s",
         type=float,
@@ -98,6 +113,8 @@ def run(args: argparse.Namespace) -> int:
         start_at_unix_s=args.start_at,
         duration_s=args.duration_s,
         give_up_late_s=args.give_up_late_s,
+        single_samples=args.single_samples,
+        batch_max_age_s=args.batch_ms / 1e3,
     )
     replay_topics(args.log)  # a bad log fails before the session opens
     plan = plan_session(zenoh_settings(args))
@@ -111,7 +128,8 @@ def run(args: argparse.Namespace) -> int:
     how = "stopped" if stop.is_set() else ("gave up, behind schedule" if late else "done")
     where = f"quadnet/{drones[0]}/" if len(drones) == 1 else f"{len(drones)} drones"
     print(
-        f"replay: {how}: {stats.published} messages of {args.log} on {where} in {stats.wall_s:.2f} s"
+        f"replay: {how}: {stats.published} messages{'' if settings.single_samples else ' (batched samples)'}"
+        f" of {args.log} on {where} in {stats.wall_s:.2f} s"
         f" (at worst {stats.max_late_s * 1e3:.1f} ms behind schedule); {undelivered_text(stats)}",
         file=sys.stderr,
         flush=True,

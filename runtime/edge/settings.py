@@ -216,6 +216,11 @@ class ReplaySettings:
     # A timed replay this far behind its schedule gives up (a benchmark's publisher that cannot offer
     # the load, or a subscriber holding it back); None: never.
     give_up_late_s: float | None = None
+    # IMU samples go out in ImuBatch messages (runtime.core.batches: a batch ends at this age on the
+    # replay's schedule, at 8 samples, and right after an epoch's last two grid times); True: one
+    # ImuSample per message, the contract's worst case for a subscriber.
+    single_samples: bool = False
+    batch_max_age_s: float = 0.05
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed) and self.speed > 0):
@@ -230,6 +235,8 @@ class ReplaySettings:
             raise QuadnetError(f"--give-up-late-s must be positive, got {self.give_up_late_s}")
         if self.start_at_unix_s is not None and not math.isfinite(self.start_at_unix_s):
             raise QuadnetError(f"--start-at must be a finite time, got {self.start_at_unix_s}")
+        if not (math.isfinite(self.batch_max_age_s) and 0 < self.batch_max_age_s <= 1):
+            raise QuadnetError(f"--batch-ms must be within 0..1000 ms, got {self.batch_max_age_s * 1e3:g}")
         TrackerSettings(drone_id=self.drone_id)  # same rules for the drone id
 
 
