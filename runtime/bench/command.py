@@ -12,14 +12,17 @@ measured:
   ``trainer.torch_bench``, so that this process never imports torch; skipped with a line when torch is
   not installed);
 - int8 accuracy: per-epoch RMSE of int8 next to float32 on the test flights (offline runner);
-- one drone at real time: path_04 looped (clocks continued) for >= 300 epochs: end-to-end latency
-  p50/p90/p99/max, runtime CPU per flight second, peak RSS; then a shorter run of the same with
-  ``--no-streaming`` (the whole models at each close: the figures before the streaming pairs);
+- one drone at real time: path_04 looped (clocks continued): end-to-end latency p50/p90/p99/max,
+  runtime CPU per flight second, peak RSS, the runtime's latency stages; on batched input (ImuBatch, the
+  replay's default), then on single-sample input (one ImuSample per message, the contract's worst case),
+  then with ``--baseline DIR`` the same single-sample run on that checkout's runtime (e.g. main's: the
+  side by side in the same run, on the same machine); then a shorter batched run with ``--no-streaming``
+  (the whole models at each close);
 - the same at 20x replay speed;
 - fleet: N drones (distinct ids, spread over a few publisher processes, different flights, starts spread
   over one epoch) into one runtime for 60 s each step; N goes up from 100 while a step holds, down when
   it does not; held = p99 <= 50 ms, nothing lost (sent == handled), every drone's epochs out, the
-  publishers on schedule.
+  publishers on schedule; once per input kind, and on single samples for the baseline's runtime.
 
 Writes ``reports/bench.json`` and prints a table. ``--quick``: the same pipeline in seconds (tests).
 """
@@ -73,7 +76,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="S",
         help="the drones' starts spread over S seconds (default 1: epochs spread; 0: all in step)",
     )
+    parser.add_argument("--fleet-steps", type=int, default=None, metavar="N", help="steps per fleet search")
     parser.add_argument("--realtime-s", type=float, default=None, metavar="S", help="one-drone run length")
+    parser.add_argument(
+        "--baseline",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="another checkout of this project (e.g. `git archive main | tar -x -C DIR`): its runtime on "
+        "single-sample input beside this code's, in the same run (the publishers are this code's)",
+    )
     parser.add_argument("--cpus", default="0,1", help="CPUs to pin everything to (default %(default)s)")
     parser.add_argument(
         "--nice",
@@ -107,6 +119,31 @@ def _cpus(text: str) -> tuple[int, ...]:
     return wanted
 
 
+def _baseline(path: Path | None) -> Path | None:
+    """The baseline checkout, checked to hold a runtime (absolute: its processes run there)."""
+    if path is None:
+        return None
+    if not (path / "runtime" / "cli.py").is_file():
+        raise QuadnetError(f"--baseline {path}: not a checkout of this project (no runtime/cli.py)")
+    return path.resolve()
+
+
+def _commit_of(path: Path) -> str | None:
+    """The baseline's commit: a git checkout's HEAD, or a COMMIT file beside an exported tree."""
+    import subprocess
+
+    try:
+        done = subprocess.run(
+            ["git", "-C", str(path), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10
+        )
+    except OSError:
+        done = None
+    if done is not None and done.returncode == 0:
+        return done.stdout.strip()
+    marker = path / "COMMIT"
+    return marker.read_text().strip() if marker.is_file() else None
+
+
 def run(args: argparse.Namespace) -> int:
     # Here, not at the top: runtime.cli imports this module in every runtime process to register the
     # subcommand, and the bench's parts load only when the bench runs.
@@ -124,6 +161,7 @@ def run(args: argparse.Namespace) -> int:
         "fleet_s": args.fleet_duration_s,
         "fleet_stagger_s": args.fleet_stagger_s,
         "realtime_s": args.realtime_s,
+        "fleet_steps": args.fleet_steps,
     }
     plan: Plan = replace(
         QUICK if args.quick else Plan(), **{k: v for k, v in overrides.items() if v is not None}
@@ -143,12 +181,14 @@ def run(args: argparse.Namespace) -> int:
                 f"{path} is missing: run `trainer import-dataset` first (run from the repo root)"
             )
     entries = read_manifest(args.models)  # a bad models directory fails here, before any process starts
+    baseline = _baseline(args.baseline)
     t_start = time.monotonic()
     out: dict = {
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
         "command": "runtime bench"
         + (" --quick" if args.quick else "")
-        + (f" --nice {args.nice}" if args.nice else ""),
+        + (f" --nice {args.nice}" if args.nice else "")
+        + (f" --baseline {args.baseline}" if args.baseline else ""),
         "quick": bool(args.quick),
         "machine": report.machine(cpus),
         "versions": report.versions(),
@@ -167,15 +207,40 @@ def run(args: argparse.Namespace) -> int:
     out["inference"] = inference_timing.inference(args.models, plan, work, say)
     out["int8_accuracy"] = accuracy.int8_accuracy(args.models, say)
 
-    def one_drone(name: str, speed: float, flight_s: float, streaming: bool = True) -> Scenario:
-        return scenario(name, 1, (REALTIME_FLIGHT,), speed, flight_s, 0.0, args.models, plan, streaming)
+    def one_drone(
+        name: str,
+        speed: float,
+        flight_s: float,
+        streaming: bool = True,
+        single: bool = False,
+        code: Path | None = None,
+    ) -> Scenario:
+        return scenario(
+            name, 1, (REALTIME_FLIGHT,), speed, flight_s, 0.0, args.models, plan, streaming, single, code
+        )
 
-    runs = (  # (report key, what is said, the scenario)
+    looped = f"{REALTIME_FLIGHT} looped for {plan.realtime_s:.0f} s of flight"
+    runs: list[tuple[str, str, Scenario]] = [  # (report key, what is said, the scenario)
         (
             "realtime",
-            f"one drone at real time: {REALTIME_FLIGHT} looped for {plan.realtime_s:.0f} s of flight",
+            f"one drone at real time, batched input: {looped}",
             one_drone("realtime", 1.0, plan.realtime_s),
         ),
+        (
+            "realtime_single",
+            f"one drone at real time, single-sample input: {looped}",
+            one_drone("realtime-single", 1.0, plan.realtime_s, single=True),
+        ),
+    ]
+    if baseline is not None:
+        runs.append(
+            (
+                "baseline_realtime_single",
+                f"one drone at real time, single-sample input, the baseline's runtime: {looped}",
+                one_drone("realtime-baseline", 1.0, plan.realtime_s, single=True, code=baseline),
+            )
+        )
+    runs += [
         (
             "realtime_no_streaming",
             f"one drone at real time, whole models at each close (--no-streaming): {plan.whole_s:.0f} s",
@@ -186,11 +251,17 @@ def run(args: argparse.Namespace) -> int:
             f"one drone at {plan.fast_speed:g}x: {plan.fast_s:.0f} s of flight",
             one_drone("fast", plan.fast_speed, plan.fast_s),
         ),
-    )
+    ]
+    base: dict = {}
+    if baseline is not None:
+        out["baseline"] = base = {"code": str(baseline), "commit": _commit_of(baseline)}
     for key, what, s in runs:
         say(what)
         result = run_scenario(s, work, cpus)
-        out[key] = result.as_dict()
+        if key.startswith("baseline_"):
+            base[key.removeprefix("baseline_")] = result.as_dict()
+        else:
+            out[key] = result.as_dict()
         say(result.line())
     say(
         f"one drone at real time under hostile load ({plan.hostile_foreign_drones} foreign drone ids, "
@@ -204,6 +275,11 @@ def run(args: argparse.Namespace) -> int:
     out["hostile"] = result.as_dict()
     say(result.line())
     out["fleet"] = fleet_search(args.models, plan, work, cpus, t_start, say)
+    out["fleet_single"] = fleet_search(args.models, plan, work, cpus, t_start, say, True, None, " single")
+    if baseline is not None:
+        base["fleet_single"] = fleet_search(
+            args.models, plan, work, cpus, t_start, say, True, baseline, " baseline"
+        )
     out["bridge"] = bridge_figures(quick=args.quick)
     out["elapsed_s"] = round(time.monotonic() - t_start, 1)
     out["targets"] = report.targets(out)

@@ -12,7 +12,7 @@ from pathlib import Path
 from runtime.bench.plan import FLIGHTS, TARGETS, Plan, flight_name
 from runtime.bench.scenario import ScenarioResult, run_scenario, scenario
 
-LADDER = (1, 2, 3, 5, 10, 25, 50, 75, 100, 150, 200, 250, 300, 400, 500)
+LADDER = (1, 2, 3, 5, 10, 25, 50, 75, 100, 125, 150, 200, 250, 300, 400, 500)
 P99_MS = TARGETS["fleet_p99_ms"]
 MAX_LATE_S = 0.25  # publishers further behind their schedule than this did not offer the load
 
@@ -45,20 +45,43 @@ def _next_size(ladder: list[int], largest_held: int | None, smallest_failed: int
 
 
 def fleet_search(
-    models: Path, plan: Plan, work: Path, cpus: tuple[int, ...], t_start: float, say: Callable[[str], None]
+    models: Path,
+    plan: Plan,
+    work: Path,
+    cpus: tuple[int, ...],
+    t_start: float,
+    say: Callable[[str], None],
+    single_samples: bool = False,
+    code: Path | None = None,
+    label: str = "",
 ) -> dict:
+    """The search for one input kind (``single_samples``) and one checkout's runtime (``code``), from
+    the plan's first size for that kind."""
     flights = tuple(sorted((FLIGHTS / "horizontal").glob("path_*.mcap")))
-    ladder = sorted({*(n for n in LADDER if n <= plan.fleet_max), plan.fleet_start, plan.fleet_max})
+    first = plan.fleet_start_single if single_samples else plan.fleet_start
+    first = min(max(1, first), plan.fleet_max)
+    ladder = sorted({*(n for n in LADDER if n <= plan.fleet_max), first, plan.fleet_max})
     steps: list[dict] = []
     largest_held: int | None = None
     smallest_failed: int | None = None
-    n: int | None = plan.fleet_start
+    n: int | None = first
     while n is not None and len(steps) < plan.fleet_steps:
         if time.monotonic() - t_start + plan.fleet_s + 15 + 0.05 * n > plan.budget_s:
             say(f"fleet: no time left for a {n}-drone step within the bench's budget")
             break
-        say(f"fleet: {n} drones for {plan.fleet_s:.0f} s")
-        step = scenario(f"fleet{n}", n, flights, 1.0, plan.fleet_s, plan.fleet_stagger_s, models, plan)
+        say(f"fleet{label}: {n} drones for {plan.fleet_s:.0f} s")
+        step = scenario(
+            f"fleet{n}{label.replace(' ', '-')}",
+            n,
+            flights,
+            1.0,
+            plan.fleet_s,
+            plan.fleet_stagger_s,
+            models,
+            plan,
+            single_samples=single_samples,
+            code=code,
+        )
         r = run_scenario(step, work, cpus)
         ok, why = held(r)
         steps.append({**r.as_dict(), "held": ok, "verdict": why})
@@ -72,6 +95,8 @@ def fleet_search(
     return {
         "max_drones": largest_held or 0,
         "smallest_failed": smallest_failed,
+        "input_kind": "single" if single_samples else "batched",
+        "code": "this checkout" if code is None else str(code),
         "criterion": "p99 <= 50 ms, every sample handled, every drone's epochs out, publishers on schedule",
         "duration_s_per_step": plan.fleet_s,
         "stagger_s": plan.fleet_stagger_s,

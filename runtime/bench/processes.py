@@ -52,15 +52,23 @@ def own_cpu_s() -> float:
 
 
 class Child:
-    """A Python child process (``python -u -m MODULE ...``), its output in files, pinned to ``cpus``."""
+    """A Python child process (``python -u -m MODULE ...``), its output in files, pinned to ``cpus``; with
+    ``cwd`` run there, on that checkout's code (``-m`` puts the working directory first on the path)."""
 
-    def __init__(self, name: str, module_args: list[str], workdir: Path, cpus: tuple[int, ...]) -> None:
+    def __init__(
+        self,
+        name: str,
+        module_args: list[str],
+        workdir: Path,
+        cpus: tuple[int, ...],
+        cwd: Path | None = None,
+    ) -> None:
         self.name = name
         self.err_path = workdir / f"{name}.err"
         self._out = open(workdir / f"{name}.out", "w")  # closed in wait()
         self._err = open(self.err_path, "w")
         self.proc = subprocess.Popen(
-            [sys.executable, "-u", "-m", *module_args], stdout=self._out, stderr=self._err
+            [sys.executable, "-u", "-m", *module_args], stdout=self._out, stderr=self._err, cwd=cwd
         )
         pin(self.proc.pid, cpus)
 

@@ -50,20 +50,30 @@ def versions() -> dict[str, str | None]:
     return out
 
 
+_STAGE_TARGETS = ("close", "models", "heading_position", "publish")
+
+
 def targets(report: dict) -> dict:
-    rt, fleet = report["realtime"], report["fleet"]
+    """Each target of ``plan.TARGETS`` against this code's figures (batched input unless ``_single``)."""
+    rt, single, fleet = report["realtime"], report["realtime_single"], report["fleet"]
     ratios = [
         m["torch"]["torch_over_onnxruntime"]
         for m in report["inference"]["models"].values()
         if "torch_over_onnxruntime" in m["torch"]
     ]
+    stages = rt.get("stages_ms") or {}
     rows = {
         "realtime_p50_ms": (rt["latency_ms"]["p50"], "<="),
         "realtime_p99_ms": (rt["latency_ms"]["p99"], "<="),
+        "realtime_single_p50_ms": (single["latency_ms"]["p50"], "<="),
+        "realtime_single_p99_ms": (single["latency_ms"]["p99"], "<="),
         "cpu_pct_per_drone": (rt["cpu_pct_per_drone"], "<="),
+        "cpu_pct_per_drone_single": (single["cpu_pct_per_drone"], "<="),
         "peak_rss_mb": (rt["peak_rss_mb"], "<="),
         "torch_over_onnxruntime": (min(ratios) if ratios else None, ">="),
         "fleet_drones": (fleet["max_drones"], ">="),
+        "fleet_drones_single": (report["fleet_single"]["max_drones"], ">="),
+        **{f"stage_{k}_ms": (stages.get(k), "<=") for k in _STAGE_TARGETS},
     }
     out = {}
     for name, (value, op) in rows.items():
@@ -91,35 +101,42 @@ def write_report(path: Path, report: dict) -> None:
 
 def _runs_table(report: dict) -> list[str]:
     lines = [
-        f"{'run':<22} {'epochs':>7} {'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8} {'max ms':>8} "
+        f"{'run':<32} {'epochs':>7} {'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8} {'max ms':>8} "
         f"{'CPU/drone':>10} {'RSS MB':>7} {'lost':>5} {'other load':>11}",
     ]
-    runs = [report["realtime"], report["realtime_no_streaming"], report["fast"]]
+    base = report.get("baseline") or {}
+    runs = [report["realtime"], report["realtime_single"]]
+    if "realtime_single" in base:
+        runs.append(base["realtime_single"])
+    runs += [report["realtime_no_streaming"], report["fast"]]
     if "hostile" in report:
         runs.append(report["hostile"])
-    held = report["fleet"].get("held_step")
-    if held:
-        runs.append(held)
+    for fleet in (report["fleet"], report["fleet_single"], base.get("fleet_single") or {}):
+        if fleet.get("held_step"):
+            runs.append(fleet["held_step"])
     for r in runs:
         lat = r["latency_ms"]
         label = f"{r['drones']} drone{'s' if r['drones'] > 1 else ''} @ {r['speed']:g}x"
+        label += ", single" if r.get("input_kind") == "single" else ""
+        label += ", baseline" if r.get("code", "this checkout") != "this checkout" else ""
         if r["name"] == "realtime-whole":
             label += ", whole"
         if r["name"] == "hostile":
             label += ", hostile"
         lines.append(
-            f"{label:<22} {lat['count']:>7} {lat['p50']:>8.2f} {lat['p90']:>8.2f} {lat['p99']:>8.2f} "
+            f"{label:<32} {lat['count']:>7} {lat['p50']:>8.2f} {lat['p90']:>8.2f} {lat['p99']:>8.2f} "
             f"{lat['max']:>8.2f} {r['cpu_s_per_flight_s_per_drone'] * 100:>9.2f}% {r['peak_rss_mb']:>7.0f} "
             f"{'-' if r['lost'] is None else r['lost']:>5} {r['other_load_cores']:>8.2f} cores"
         )
     lines.append(
-        "  (CPU/drone: runtime CPU seconds per flight second per drone, % of one core; whole: "
+        "  (single: one ImuSample per message, else ImuBatch; baseline: the --baseline checkout's runtime; "
+        "CPU/drone: runtime CPU seconds per flight second per drone, % of one core; whole: "
         "--no-streaming, the whole models at each close; hostile: beside a flood of foreign drone ids and "
         "malformed payloads, runtime.bench.flood)"
     )
     lines.append("")
     lines.append("where one drone's latency goes at real time (p50 of each stage, ms):")
-    for r in runs[:2]:
+    for r in runs[: 4 if base else 3]:
         st = r.get("stages_ms") or {}
         if st:
             hop = r["latency_ms"]["p50"] - sum(st.values())
@@ -163,11 +180,20 @@ def _inference_table(report: dict) -> list[str]:
 
 def format_table(report: dict) -> str:
     """The figures as the README quotes them."""
-    m, v, f = report["machine"], report["versions"], report["fleet"]
-    steps = ", ".join(
-        f"{s['drones']}: {'held' if s['held'] else 'failed'} (p99 {s['latency_ms']['p99']:.1f} ms)"
-        for s in f["steps"]
-    )
+    m, v = report["machine"], report["versions"]
+    fleets = [("batched", report["fleet"]), ("single", report["fleet_single"])]
+    if (report.get("baseline") or {}).get("fleet_single"):
+        fleets.append(("baseline, single", report["baseline"]["fleet_single"]))
+    fleet_lines = [
+        f"fleet ({kind}): max {f['max_drones']} drones held at real time "
+        f"for {f['duration_s_per_step']:.0f} s ("
+        + ", ".join(
+            f"{s['drones']}: {'held' if s['held'] else 'failed'} (p99 {s['latency_ms']['p99']:.1f} ms)"
+            for s in f["steps"]
+        )
+        + ")"
+        for kind, f in fleets
+    ]
     met = "; ".join(
         f"{k} {t['target']}: {('-' if t['measured'] is None else round(t['measured'], 2))} "
         f"{'met' if t['met'] else ('n/a' if t['met'] is None else 'MISSED')}"
@@ -185,8 +211,7 @@ def format_table(report: dict) -> str:
             "",
             *_inference_table(report),
             "",
-            f"fleet: max {f['max_drones']} drones held at real time for {f['duration_s_per_step']:.0f} s "
-            f"({steps})",
+            *fleet_lines,
             *([format_line(report["bridge"])] if "bridge" in report else []),
             "",
             f"targets: {met}",

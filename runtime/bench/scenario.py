@@ -51,6 +51,11 @@ class Scenario:
     # Hostile load beside the drones (runtime.bench.flood): (foreign drone ids, malformed payloads per
     # second), from 2 s after the flight start to its end; None: none.
     flood: tuple[int, float] | None = None
+    # The publishers' input kind: False, ImuBatch messages (the replay's default); True, one ImuSample each.
+    single_samples: bool = False
+    # The runtime process runs this checkout's code (e.g. main's, for a side by side in the same run);
+    # None: this one's. The publishers and the subscriber are always this code's.
+    code: Path | None = None
 
 
 def scenario(
@@ -63,6 +68,8 @@ def scenario(
     models: Path,
     plan: Plan,
     streaming: bool = True,
+    single_samples: bool = False,
+    code: Path | None = None,
 ) -> Scenario:
     """A scenario with the plan's margins; a fleet's drones spread over 2-4 publisher processes."""
     return Scenario(
@@ -75,6 +82,8 @@ def scenario(
         stagger_s=stagger_s,
         models_dir=models,
         streaming=streaming,
+        single_samples=single_samples,
+        code=code,
         start_margin_s=plan.start_margin_s,
         drain_idle_s=plan.drain_idle_s,
     )
@@ -87,6 +96,8 @@ class ScenarioResult:
     publishers: int
     speed: float
     flight_s_per_drone: float
+    input_kind: str  # "batched" (ImuBatch) or "single" (ImuSample)
+    code: str  # "this checkout" or the other checkout's directory
     flights: list[str]
     wall_s: float  # flight start to last estimate
     latency_ms: dict[str, float]
@@ -146,7 +157,7 @@ def percentiles_ms(latency_ns: list[int] | np.ndarray) -> dict[str, float]:
 def _runtime_args(s: Scenario, endpoint: str, diagnostics: Path) -> list[str]:
     return [
         "runtime.cli",
-        *("--models", str(s.models_dir), "--mode", s.mode, "--trajectory", s.trajectory),
+        *("--models", str(s.models_dir.resolve()), "--mode", s.mode, "--trajectory", s.trajectory),
         *("--drone", "*", "--quiet", "--listen", endpoint, "--diagnostics", str(diagnostics)),
         *(["--int8"] if s.int8 else []),
         *([] if s.streaming else ["--no-streaming"]),
@@ -162,6 +173,7 @@ def _replay_args(s: Scenario, p: int, publishers: int, start_at: float, endpoint
         *("--start-at", f"{start_at + s.stagger_s * p / s.drones:.6f}"),
         *("--stagger-s", f"{s.stagger_s * publishers / s.drones:.9f}"),
         *("--wait-s", "30", "--give-up-late-s", "5", "--connect", endpoint),
+        *(["--single-samples"] if s.single_samples else []),
     ]
 
 
@@ -175,7 +187,9 @@ def run_scenario(s: Scenario, workdir: Path, cpus: tuple[int, ...]) -> ScenarioR
     busy0, own0 = machine_busy_s(), own_cpu_s()
     t_begin = time.monotonic()
     try:
-        runtime = Child(f"{s.name}-runtime", _runtime_args(s, endpoint, diagnostics_path), workdir, cpus)
+        runtime = Child(
+            f"{s.name}-runtime", _runtime_args(s, endpoint, diagnostics_path), workdir, cpus, cwd=s.code
+        )
         children.append(runtime)
         runtime.wait_line(r"^runtime: ready", 60)
         arrivals_path = workdir / f"{s.name}-subscriber.json"
@@ -245,6 +259,8 @@ def run_scenario(s: Scenario, workdir: Path, cpus: tuple[int, ...]) -> ScenarioR
         publishers=publishers,
         speed=s.speed,
         flight_s_per_drone=s.duration_s,
+        input_kind="single" if s.single_samples else "batched",
+        code="this checkout" if s.code is None else str(s.code),
         flights=sorted({flight_name(s.flights[p % len(s.flights)]) for p in range(publishers)}),
         wall_s=t1 - t0,
         latency_ms=percentiles_ms([r[3] for r in records]),
