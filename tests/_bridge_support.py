@@ -14,12 +14,15 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from proto.quadnet.v1.messages_pb2 import BridgeStatus, ImuSample, PositionEstimate
+from proto.quadnet.v1.messages_pb2 import BridgeStatus, ImuBatch, ImuSample, PositionEstimate
 from runtime.bridge.emulation.fake_dot import Rows
+from runtime.core.batches import samples_of
 from runtime.core.timebase import nearest_branch_us
 from runtime.core.topics import imu_id_from_topic
 from runtime.edge.settings import ZenohSettings
-from runtime.edge.transport import free_port, open_session, plan_session
+from runtime.edge.transport import encoding_of, free_port, open_session, plan_session
+
+BATCH = encoding_of(ImuBatch)
 
 
 def endpoint(port: int) -> str:
@@ -32,6 +35,7 @@ class Collected:
     order: list[int] = field(default_factory=list)  # IMU id of every sample, in arrival order
     status: list[BridgeStatus] = field(default_factory=list)
     positions: list[PositionEstimate] = field(default_factory=list)
+    messages: int = 0  # IMU messages (a batch is one)
 
 
 class Collector:
@@ -48,9 +52,14 @@ class Collector:
         payload = sample.payload.to_bytes()
         with self._lock:
             k = imu_id_from_topic(topic)
-            if k is not None:
-                self.data.imu.setdefault(k, []).append(ImuSample.FromString(payload))
-                self.data.order.append(k)
+            if k is not None:  # the bridge's batches, or with --single-samples one sample a message
+                if sample.encoding == BATCH:
+                    got = samples_of(ImuBatch.FromString(payload))
+                else:
+                    got = [ImuSample.FromString(payload)]
+                self.data.imu.setdefault(k, []).extend(got)
+                self.data.order.extend([k] * len(got))
+                self.data.messages += 1
             elif topic == "bridge/status":
                 self.data.status.append(BridgeStatus.FromString(payload))
             elif topic == "position":

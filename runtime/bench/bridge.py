@@ -26,11 +26,16 @@ FLIGHT = Path("data/flights/horizontal/path_04.mcap")
 DRONE = "bench-bridge"
 SUBSCRIBER = """
 import sys, time, zenoh
+from proto.quadnet.v1.messages_pb2 import ImuBatch
 from runtime.edge.settings import ZenohSettings
-from runtime.edge.transport import open_session, plan_session
+from runtime.edge.transport import encoding_of, open_session, plan_session
 count = [0]
+BATCH = encoding_of(ImuBatch)
+def got(sample):  # samples: a batch's, or one a message
+    n = len(ImuBatch.FromString(sample.payload.to_bytes()).sensor_time_us) if sample.encoding == BATCH else 1
+    count[0] += n
 with open_session(plan_session(ZenohSettings(listen=(sys.argv[1],)))) as s:
-    sub = s.declare_subscriber(sys.argv[2], lambda sample: count.__setitem__(0, count[0] + 1))
+    sub = s.declare_subscriber(sys.argv[2], got)
     print("ready", flush=True)
     sys.stdin.readline()
     print(count[0], flush=True)

@@ -29,6 +29,7 @@ from runtime.bridge.output import BRIDGE_STATUS_TOPIC, BridgeRecorder, Publisher
 from runtime.bridge.sensor import LINK_ERRORS, BleBackend, DotSession
 from runtime.bridge.settings import BridgeSettings
 from runtime.bridge.timebase import Stamped, TimeBase
+from runtime.core.batches import BatchPolicy, BatchSettings, batch_of
 from runtime.core.errors import QuadnetError
 from runtime.core.ratelimit import RateLimit
 from runtime.core.topics import imu_topic
@@ -94,6 +95,15 @@ class Bridge:
         self._late: dict[int, asyncio.Task] = {}  # bring-ups still going when the others started
         self._messages = {k: ImuSample(drone_id=settings.drone_id, imu_id=k) for k in self.sessions}
         self._direct_perf_ns = -1  # the notification being handled: its sample is published at once
+        # Batched output (runtime.core.batches' rule on the arrival clock, perf_counter ns): each IMU's
+        # samples not yet published, and the arrival of the oldest one.
+        self._batches = (
+            None
+            if settings.single_samples
+            else BatchPolicy(BatchSettings(max_age_s=settings.batch_max_age_s))
+        )
+        self._pending: dict[int, list[ImuSample]] = {k: [] for k in self.sessions}
+        self._pending_perf_ns: dict[int, list[int]] = {k: [] for k in self.sessions}
         self.latency_ns = np.zeros(_LATENCY_SLOTS, np.int64)
         self.latency_count = 0
         self._status_at_us = 0
@@ -106,6 +116,8 @@ class Bridge:
         tasks: list[asyncio.Task] = []
         try:
             tasks.append(asyncio.create_task(self._status_loop(), name="bridge-status"))
+            if self._batches is not None:
+                tasks.append(asyncio.create_task(self._batch_loop(), name="bridge-batches"))
             await self._start()
             self.state = "streaming"
             tasks += [
@@ -333,6 +345,7 @@ class Bridge:
             stats = self.stats[session.imu_id]
             if stats.state != State.FAILED:
                 stats.state = State.STOPPED
+        self._flush_all()  # what came in until the last sensor stopped
         self._publish_status()
 
     async def _guarded(self, session: DotSession, op: object) -> object:
@@ -395,16 +408,60 @@ class Bridge:
         elif msg.HasField("quat"):
             msg.ClearField("quat")
             msg.ClearField("euler_deg")
-        self.publishers.imu[k].put(msg.SerializeToString())
-        if perf_ns == self._direct_perf_ns:
-            self.latency_ns[self.latency_count % _LATENCY_SLOTS] = time.perf_counter_ns() - perf_ns
-            self.latency_count += 1
+        batches = self._batches
+        if batches is None:
+            self.publishers.imu[k].put(msg.SerializeToString())
+            if perf_ns == self._direct_perf_ns:
+                self._latency(perf_ns)
+        else:
+            pending = self._pending[k]
+            copy = ImuSample()
+            copy.CopyFrom(msg)
+            pending.append(copy)
+            self._pending_perf_ns[k].append(perf_ns)
+            now_ns = time.perf_counter_ns()
+            if batches.add(k, st.sensor_time_us, now_ns, copy.ByteSize()):
+                self._flush(k)
+            for other in batches.expired(now_ns):
+                self._flush(int(other))
         if self.recorder is not None:
             self.recorder.write(imu_topic(k), wall_ns, msg)
         stats = self.stats[k]
         stats.samples += 1
         stats.gaps += st.gap
         stats.window_samples += 1
+
+    def _latency(self, perf_ns: int) -> None:
+        self.latency_ns[self.latency_count % _LATENCY_SLOTS] = time.perf_counter_ns() - perf_ns
+        self.latency_count += 1
+
+    def _flush(self, k: int) -> None:
+        """IMU k's pending samples as one ImuBatch; each sample's latency (arrival -> put) is counted."""
+        pending = self._pending[k]
+        if self._batches is not None:
+            self._batches.ended(k)
+        if not pending:
+            return
+        self.publishers.imu[k].put(batch_of(pending).SerializeToString())
+        arrivals = self._pending_perf_ns[k]
+        for perf_ns in arrivals:
+            self._latency(perf_ns)
+        pending.clear()
+        arrivals.clear()
+
+    def _flush_all(self) -> None:
+        for k in sorted(self._pending, key=lambda k: self._pending_perf_ns[k][:1]):
+            self._flush(k)
+
+    async def _batch_loop(self) -> None:
+        """A quiet sensor's last samples go out ``batch_max_age_s`` after their first one arrived."""
+        batches = self._batches
+        assert batches is not None
+        period_s = min(0.01, self.settings.batch_max_age_s / 4)
+        while not self.stop.is_set():
+            await asyncio.sleep(period_s)  # the arrival clock is the real one, whatever the BLE clock
+            for k in batches.expired(time.perf_counter_ns()):
+                self._flush(int(k))
 
     # -------------------------------------------------------------------------------- status, events
 

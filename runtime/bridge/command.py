@@ -93,6 +93,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="S",
         help="reconnect a sensor silent this long (default %(default)s)",
     )
+    parser.add_argument(
+        "--single-samples",
+        action="store_true",
+        help="publish each sample in its own ImuSample message (default: ImuBatch messages of up to "
+        "--batch-ms of one sensor's samples, ended right after the samples that reach an epoch's end)",
+    )
+    parser.add_argument(
+        "--batch-ms",
+        type=float,
+        default=DEFAULTS.batch_max_age_s * 1e3,
+        metavar="MS",
+        help="a batch waits at most MS milliseconds after its first sample's arrival (default %(default)g)",
+    )
     parser.add_argument("--scan", action="store_true", help="list the DOTs in range: name, address, signal")
     parser.add_argument(
         "--seconds", type=float, default=10.0, metavar="S", help="--scan: how long (default 10)"
@@ -131,6 +144,8 @@ def settings_of(args: argparse.Namespace) -> BridgeSettings:
         trajectory=args.trajectory,
         zenoh=zenoh_settings(args),
         silence_s=args.silence_s,
+        single_samples=args.single_samples,
+        batch_max_age_s=args.batch_ms / 1e3,
     )
 
 
@@ -230,7 +245,9 @@ async def _serve(settings: BridgeSettings, session: Any, emulate: Path | None) -
 
     async with _backend(emulate) as backend:
         await _preflight(backend)
-        publishers = Publishers(session, settings.drone_id, [s.imu_id for s in settings.sensors])
+        publishers = Publishers(
+            session, settings.drone_id, [s.imu_id for s in settings.sensors], not settings.single_samples
+        )
         recorder = BridgeRecorder(settings.record) if settings.record else None
         bridge = Bridge(settings, backend, publishers, recorder, _log)
         caught: list[str] = []

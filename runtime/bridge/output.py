@@ -1,6 +1,7 @@
-"""What the bridge puts out: ``ImuSample`` on ``quadnet/{drone}/imu/{k}`` and ``BridgeStatus`` on
+"""What the bridge puts out: ``ImuBatch`` (or with ``--single-samples`` ``ImuSample``) on
+``quadnet/{drone}/imu/{k}`` and ``BridgeStatus`` on
 ``quadnet/{drone}/bridge/status`` (through the project's Zenoh adapter: reliable, congestion control BLOCK),
-and with ``--record`` the same messages as an MCAP flight log.
+and with ``--record`` the same samples as an MCAP flight log (one ImuSample each).
 
 The recording is a flight log like ``data/flights`` (topics ``imu/K``, plus ``bridge/status``), with the
 ``flight`` metadata record of an imported Xsens session (``trainer import-xsens``) and ``recorded_by``: log
@@ -18,7 +19,7 @@ from typing import Any
 import zenoh
 from google.protobuf.message import Message
 
-from proto.quadnet.v1.messages_pb2 import BridgeStatus, ImuSample
+from proto.quadnet.v1.messages_pb2 import BridgeStatus, ImuBatch, ImuSample
 from runtime.core.topics import BRIDGE_STATUS_TOPIC, imu_topic, key
 from runtime.edge.transport import proto_publisher
 from runtime.flightlog import FLIGHT_METADATA, RECORDING_FLUSH_EVERY_NS, FlightLogWriter, encode_metadata
@@ -29,8 +30,11 @@ RECORDED_BY = "runtime bridge --record"
 class Publishers:
     """One declared publisher per IMU key and one for the status."""
 
-    def __init__(self, session: zenoh.Session, drone_id: str, imu_ids: list[int]) -> None:
-        self.imu = {k: proto_publisher(session, key(drone_id, imu_topic(k)), ImuSample) for k in imu_ids}
+    def __init__(
+        self, session: zenoh.Session, drone_id: str, imu_ids: list[int], batched: bool = True
+    ) -> None:
+        kind = ImuBatch if batched else ImuSample  # the encoding's schema tells the runtime which
+        self.imu = {k: proto_publisher(session, key(drone_id, imu_topic(k)), kind) for k in imu_ids}
         self.status = proto_publisher(session, key(drone_id, BRIDGE_STATUS_TOPIC), BridgeStatus)
 
     def close(self) -> None:

@@ -65,9 +65,16 @@ class BridgeSettings:
     # A sensor whose first notifications all arrive shorter than the payload: the link's MTU is too small.
     truncated_limit: int = 3
     timebase: TimeBaseSettings = field(default_factory=TimeBaseSettings)
+    # The samples go out in ImuBatch messages (runtime.core.batches: a batch ends this long after its first
+    # sample's arrival, at 8 samples, and right after an epoch's last two grid times); True: one ImuSample
+    # per notification.
+    single_samples: bool = False
+    batch_max_age_s: float = 0.05
 
     def __post_init__(self) -> None:
         TrackerSettings(drone_id=self.drone_id)  # the runtime's rules for a drone id
+        if not (math.isfinite(self.batch_max_age_s) and 0 < self.batch_max_age_s <= 1):
+            raise QuadnetError(f"--batch-ms must be within 0..1000 ms, got {self.batch_max_age_s * 1e3:g}")
         ids = [s.imu_id for s in self.sensors]
         if len(set(ids)) != len(ids) or not all(1 <= k <= MAX_SENSORS for k in ids):
             raise QuadnetError(f"--sensor ids must be distinct and within 1..{MAX_SENSORS}, got {ids}")
