@@ -18,7 +18,8 @@ def test_bridge_figures_quick() -> None:
     for n in (alone["notifications"], full["published"]):
         assert abs(n - expected) <= 0.1 * expected  # real time: 4 sensors x 60 Hz
     assert full["gaps"] == 0 and f["subscriber_received"] >= full["published"]
-    assert full["arrival_to_publish_us"]["count"] == full["published"]
+    # Each sample's wait is counted when its batch goes out: a batch (at most 8) per sensor either side.
+    assert abs(full["arrival_to_publish_us"]["count"] - full["published"]) <= 4 * 8
     for value in (
         alone["cpu_us_per_notification"],
         full["cpu_us_per_notification"],

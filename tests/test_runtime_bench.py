@@ -30,7 +30,8 @@ from _runtime_support import (
     need_models,
 )
 
-from proto.quadnet.v1.messages_pb2 import ImuSample, PositionEstimate
+from proto.quadnet.v1.messages_pb2 import ImuBatch, ImuSample, PositionEstimate
+from runtime.core.batches import samples_of
 from runtime.core.manifest import RTOL
 from runtime.core.timebase import unwrap_us
 from runtime.core.topics import imu_id_from_topic
@@ -43,7 +44,7 @@ from runtime.edge.ringbuffer import ImuRing
 from runtime.edge.runner import OfflinePipeline, run_log_detailed, settings_for_log
 from runtime.edge.settings import ZenohSettings
 from runtime.edge.tracker import Tracker
-from runtime.edge.transport import free_port, open_session, plan_session
+from runtime.edge.transport import encoding_of, free_port, open_session, plan_session
 from runtime.flightlog import message_counts, read_flight, read_flight_meta
 
 
@@ -163,10 +164,11 @@ def test_a_window_built_one_sample_ahead_is_the_whole_span_window() -> None:
 
 
 class Collector:
-    """This test's own Zenoh session, listening: every sample under quadnet/**."""
+    """This test's own Zenoh session, listening: every sample under quadnet/** (a batch's one by one)."""
 
     def __init__(self, session: zenoh.Session) -> None:
         self.imu: dict[str, list[ImuSample]] = {}
+        self.imu_messages = 0
         self.other = 0
         self._lock = threading.Lock()
         self._sub = session.declare_subscriber("quadnet/**", self._on)
@@ -175,7 +177,13 @@ class Collector:
         k = str(sample.key_expr).split("/")
         with self._lock:
             if k[2] == "imu":
-                self.imu.setdefault(k[1], []).append(ImuSample.FromString(sample.payload.to_bytes()))
+                payload = sample.payload.to_bytes()
+                if sample.encoding == encoding_of(ImuBatch):
+                    got = samples_of(ImuBatch.FromString(payload))
+                else:
+                    got = [ImuSample.FromString(payload)]
+                self.imu.setdefault(k[1], []).extend(got)
+                self.imu_messages += 1
             else:
                 self.other += 1
 
@@ -210,10 +218,10 @@ def test_one_replay_process_plays_a_fleet_with_looped_clocks() -> None:
         assert replay.wait(60) == 0, replay.output()
         sent = int(replay.wait_for(r"replay: done: (\d+) messages").group(1))
         deadline = time.monotonic() + 10  # what is still in flight on a loaded machine
-        while sum(len(v) for v in got.imu.values()) + got.other < sent and time.monotonic() < deadline:
+        while got.imu_messages + got.other < sent and time.monotonic() < deadline:
             time.sleep(0.05)
     assert sorted(got.imu) == ["fa", "fb"]
-    assert sum(len(v) for v in got.imu.values()) + got.other == sent
+    assert got.imu_messages + got.other == sent  # the replay's batches and fixes
     for drone, msgs in got.imu.items():
         assert per_loop < len(msgs) < 2 * per_loop
         assert all(m.drone_id == drone and m.timestamp_ns > 0 for m in msgs)
@@ -404,4 +412,5 @@ def test_bench_quick_writes_every_figure(tmp_path: Path) -> None:
             assert finite_positive(row["int8"]["distance_rmse_m"])
     assert finite_positive(report["int8_accuracy"]["vertical/path_09"]["float32"]["height_rmse_m"])
     assert set(report["targets"]) >= {"realtime_p50_ms", "cpu_pct_per_drone", "fleet_drones"}
-    assert "fleet: max" in result.stdout and "p99 ms" in result.stdout
+    assert "fleet (batched): max" in result.stdout and "fleet (single): max" in result.stdout
+    assert "p99 ms" in result.stdout

@@ -176,9 +176,12 @@ def test_two_runtimes_share_four_drones_behind_a_router_across_its_restart() -> 
     print(
         f"replay: {published} published, {unmatched} with no subscriber, runtimes received {received_inputs}"
     )
-    # At 4x, 0.1-0.6 s of outage is 4 drones x 480 samples/s x 4 x that; the samples in flight when the link
-    # dropped are lost uncounted (they had a subscriber when they were put).
-    assert unmatched > 100 and received_inputs <= published - unmatched
+    # At 4x, 0.1-0.6 s of outage is 4 drones x 4 IMUs x 20 batches/s x 4 x that; the messages in flight when
+    # the link dropped are lost uncounted (they had a subscriber when they were put). The other way round,
+    # the publisher learns that the link is back from a matching listener, a few ms after it is: what it
+    # put in between counts as unmatched and arrives all the same (measured: 8 messages, ~6 ms; allowed:
+    # 50 ms of it, 4 x 4 x 20 x 4 x 0.05 = 64 messages).
+    assert unmatched > 100 and received_inputs <= published - unmatched + 64
 
 
 SLOW_SUBSCRIBER = """
