@@ -28,7 +28,15 @@ from runtime.edge.navigator import track_of
 from runtime.edge.runner import log_inputs, run_log_detailed, settings_for_log
 from runtime.edge.settings import DEFAULTS
 from runtime.edge.tracker import ClosedEpoch, EpochHead, LookAhead, Tracker
-from runtime.flightlog import read_flight, read_flight_meta
+from runtime.flightlog import (
+    FLIGHT_METADATA,
+    FlightLogWriter,
+    encode_metadata,
+    iter_messages,
+    read_flight,
+    read_flight_meta,
+    topic_summary,
+)
 
 DRONE = "drone1"
 
@@ -398,3 +406,53 @@ def test_both_input_kinds_give_the_same_estimates_and_summary(trajectory, mode, 
         for r in runs
     ]
     assert summaries[0] == summaries[1]
+
+
+def test_a_log_whose_imu_channels_carry_batches_reads_and_replays_as_its_samples(tmp_path) -> None:
+    """A flight log recorded off the wire (an IMU channel with the ImuBatch schema, each batch at the log
+    time of its arrival): read_flight's arrays and iter_messages' samples are the samples', and the runner
+    (what `runtime --replay` and `runtime replay` read) gives the original flight's estimates."""
+    source = need_flight(HORIZONTAL_04)
+    meta = read_flight_meta(source)
+    stream, truth_ns = [], {}
+    for m in iter_messages(source):
+        msg = m.message
+        if imu_id_from_topic(m.topic) is not None:
+            msg = ImuSample.FromString(msg.SerializeToString())
+            msg.timestamp_ns = m.log_time_ns
+        else:
+            truth_ns[id(msg)] = m.log_time_ns
+        stream.append((m.topic, msg, m.log_time_ns))
+    log = tmp_path / "batched.mcap"
+    last = 0
+    with FlightLogWriter(log) as writer:
+        writer.add_metadata(FLIGHT_METADATA, encode_metadata(meta))
+        for topic, item in batched(stream, DEFAULT_BATCH):
+            if isinstance(item, ImuBatch):
+                last = max(last, max(item.timestamp_ns))
+            else:
+                last = max(last, truth_ns[id(item)])
+            writer.write(topic, last, item)
+    assert topic_summary(log)["imu/1"][0] == "quadnet.v1.ImuBatch"
+    a, b = read_flight(source), read_flight(log)
+    for k, x in a.imus.items():
+        y = b.imus[k]
+        for name in ("sensor_time_us", "packet_counter", "acc", "gyr", "euler_deg"):
+            assert np.array_equal(getattr(x, name), getattr(y, name), equal_nan=True), (k, name)
+    assert a.truth is not None and b.truth is not None
+    assert np.array_equal(a.truth.north_m, b.truth.north_m) and np.array_equal(
+        a.truth.log_time_ns, b.truth.log_time_ns
+    )
+    samples = [m for m in iter_messages(log, ["imu/2"])]
+    assert len(samples) == len(a.imus[2].sensor_time_us) and isinstance(samples[0].message, ImuSample)
+    loaded = models()
+    want, got = (run_log_detailed(p, loaded, "rda", "sensor").estimates for p in (source, log))
+    assert len(want) == len(got) > 30
+    for e, f in zip(want, got, strict=True):
+        assert (e.epoch, e.north_m, e.east_m, e.down_m, e.delta_distance_m) == (
+            f.epoch,
+            f.north_m,
+            f.east_m,
+            f.down_m,
+            f.delta_distance_m,
+        )

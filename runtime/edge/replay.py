@@ -46,7 +46,8 @@ from runtime.edge.settings import ReplaySettings
 from runtime.edge.transport import proto_publisher
 from runtime.flightlog import iter_messages, read_flight_meta, topic_summary
 
-_SCHEMA_OF = {"imu": schema_name(ImuSample), "truth": schema_name(GroundTruth)}
+# What a log's topics may carry (an IMU's channel either kind: the reader hands a batch on as its samples).
+_SCHEMA_OF = {"imu": (schema_name(ImuSample), schema_name(ImuBatch)), "truth": (schema_name(GroundTruth),)}
 # Messages due within this long are published together before the replay sleeps again.
 _HORIZON_NS = 500_000
 
@@ -97,9 +98,10 @@ def replay_topics(log_path: str | Path) -> list[str]:
         want = _SCHEMA_OF.get("truth" if topic == TRUTH_TOPIC else "imu" if imu_id_from_topic(topic) else "")
         if want is None or not n:
             continue
-        if schema != want:
+        if schema not in want:
             raise QuadnetError(
-                f"flight log {log_path}: topic {topic!r} carries {schema or 'no schema'}, not {want}"
+                f"flight log {log_path}: topic {topic!r} carries {schema or 'no schema'}, "
+                f"not {' or '.join(want)}"
             )
         topics.append(topic)
     if not any(imu_id_from_topic(t) for t in topics):

@@ -24,6 +24,7 @@ from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, get_chunk_data_stream
 from mcap_protobuf.decoder import DecoderFactory
 
+from runtime.core.batches import samples_of, well_formed
 from runtime.core.errors import QuadnetError
 from runtime.core.flight import FlightLog, ImuArrays, TruthArrays
 from runtime.core.topics import TRUTH_TOPIC, VIEWER_TOPIC_PREFIX, imu_id_from_topic
@@ -156,7 +157,10 @@ def read_flight(path: str | os.PathLike[str]) -> FlightLog:
             if decoder is None:
                 raise QuadnetError(f"flight log {path}: topic {channel.topic!r} is not protobuf-encoded")
             messages = [decoder(b) for b in payloads[channel_id]]
-            log_time_ns = np.array(times[channel_id], dtype=np.int64)
+            log_times = times[channel_id]
+            if imu_id is not None and messages and _is_batch(messages[0]):
+                log_times, messages = _batch_samples(path, channel.topic, log_times, messages)
+            log_time_ns = np.array(log_times, dtype=np.int64)
             if imu_id is not None:
                 imus[imu_id] = _imu_arrays(imu_id, log_time_ns, messages)
             else:
@@ -190,11 +194,39 @@ def iter_messages(path: str | os.PathLike[str], topics: Iterable[str] | None = N
             for _schema, channel, message, decoded in reader.iter_decoded_messages(
                 topics=selected, log_time_order=True
             ):
-                yield LogMessage(channel.topic, message.log_time, decoded)
+                if _is_batch(decoded):  # an ImuBatch channel: its samples one by one, at its log time
+                    for sample in _samples(path, channel.topic, decoded):
+                        yield LogMessage(channel.topic, message.log_time, sample)
+                else:
+                    yield LogMessage(channel.topic, message.log_time, decoded)
         except READ_ERRORS as exc:
             raise _corrupt(path, exc) from exc
 
 
+def _is_batch(message: Any) -> bool:
+    return message.DESCRIPTOR.full_name == _BATCH
+
+
+def _samples(path: Path, topic: str, batch: Any) -> list[Any]:
+    if not well_formed(batch):
+        raise QuadnetError(f"flight log {path}: an ImuBatch on {topic!r} whose columns disagree in length")
+    return samples_of(batch)  # type: ignore[arg-type]
+
+
+def _batch_samples(
+    path: Path, topic: str, log_times: list[int], batches: list[Any]
+) -> tuple[list[int], list[Any]]:
+    """An ImuBatch channel's samples (an IMU's channel carries one kind, told by its schema), each at its
+    batch's log time."""
+    times, samples = [], []
+    for t, batch in zip(log_times, batches, strict=True):
+        got = _samples(path, topic, batch)
+        samples += got
+        times += [t] * len(got)
+    return times, samples
+
+
+_BATCH = "quadnet.v1.ImuBatch"
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time (MCAP spec)
 
