@@ -59,6 +59,8 @@ def fleet_search(
     the plan's first size for that kind."""
     flights = tuple(sorted((FLIGHTS / "horizontal").glob("path_*.mcap")))
     first = plan.fleet_start_single if single_samples else plan.fleet_start
+    if code is not None:
+        first = plan.fleet_start_baseline
     first = min(max(1, first), plan.fleet_max)
     ladder = sorted({*(n for n in LADDER if n <= plan.fleet_max), first, plan.fleet_max})
     steps: list[dict] = []

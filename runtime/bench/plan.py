@@ -47,6 +47,7 @@ class Plan:
     torch_budget_s: float = 10.0  # per model and torch thread setting
     fleet_start: int = 300  # batched input
     fleet_start_single: int = 125
+    fleet_start_baseline: int = 75  # the baseline's runtime on single samples (today's code held 75)
     fleet_max: int = 500
     fleet_s: float = 60.0
     fleet_stagger_s: float = 1.0
@@ -71,6 +72,7 @@ QUICK = Plan(
     torch_budget_s=1.0,
     fleet_start=2,
     fleet_start_single=2,
+    fleet_start_baseline=2,
     fleet_max=2,
     fleet_s=3.0,
     fleet_steps=1,

@@ -154,11 +154,15 @@ def percentiles_ms(latency_ns: list[int] | np.ndarray) -> dict[str, float]:
     }
 
 
+_MAX_DRONES = 128  # the runtime's default --max-drones: a larger fleet raises it
+
+
 def _runtime_args(s: Scenario, endpoint: str, diagnostics: Path) -> list[str]:
     return [
         "runtime.cli",
         *("--models", str(s.models_dir.resolve()), "--mode", s.mode, "--trajectory", s.trajectory),
         *("--drone", "*", "--quiet", "--listen", endpoint, "--diagnostics", str(diagnostics)),
+        *(["--max-drones", str(s.drones)] if s.drones > _MAX_DRONES else []),
         *(["--int8"] if s.int8 else []),
         *([] if s.streaming else ["--no-streaming"]),
     ]

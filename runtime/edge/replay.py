@@ -131,6 +131,7 @@ class _Script:
     columns: list[bytes]
     # What samples sharing a batch must share: (imu_id, has euler, quat, mag); None for a fix.
     shape: list[tuple | None]
+    sizes: list[int]  # a sample's size as an ImuSample (the batching rule's byte limit counts those)
 
     @classmethod
     def load(cls, log_path: str | Path, topics: list[str]) -> _Script:
@@ -177,7 +178,10 @@ class _Script:
             if j + 1 < len(log_time_ns) and log_time_ns[j + 1] != log_time_ns[j]:
                 end = j + 1
             group_end[j] = end
-        return cls(topics, topic_index, log_time_ns, base, sensor_time_us, group_end, loop_ns, columns, shape)
+        sizes = [len(b) + 24 for b in base]  # its ids and times besides the base
+        return cls(
+            topics, topic_index, log_time_ns, base, sensor_time_us, group_end, loop_ns, columns, shape, sizes
+        )
 
 
 def _grid_ends(script: _Script, loop: int, spec: WindowSpec) -> list[bool]:
@@ -483,27 +487,31 @@ class _Batches:
         self.max_samples, self.max_bytes = settings.max_samples, settings.max_bytes - 128
         self.max_age_ns = round(settings.max_age_s * 1e9)
         self._truth_stamp = GroundTruth()
+        # When the oldest pending batch is due (schedule ns; _NEVER: nothing pending): called every tick of
+        # every drone, expire must cost one comparison when nothing is due.
+        self.due_ns = _NEVER
+        self._topic_index, self._sensor_us = script.topic_index, script.sensor_time_us
+        self._shape = script.shape
+        self._sizes = script.sizes
 
     def expire(self, now_ns: int) -> None:
         """Publish the batches that are ``max_age_s`` old at ``now_ns`` on the schedule."""
+        if now_ns < self.due_ns:
+            return
         items, since, limit = self.items, self.since, now_ns - self.max_age_ns
         for t in sorted((t for t, p in enumerate(items) if p and since[t] <= limit), key=since.__getitem__):
             self.flush(t)
 
     def play(self, i: int, end: int, now_ns: int, shift_us: int, ends: list[bool]) -> None:
         """The messages [i, end) of one log time, ``now_ns`` on the schedule."""
-        items, times, since = self.items, self.times, self.since
-        self.expire(now_ns)
-        script = self.script
-        topic_index, sensor_us, base, shape = (
-            script.topic_index,
-            script.sensor_time_us,
-            script.base,
-            script.shape,
-        )
+        items, times, since, sizes = self.items, self.times, self.since, self.bytes
+        if now_ns >= self.due_ns:
+            self.expire(now_ns)
+        topic_index, sensor_us, shape, size_of = self._topic_index, self._sensor_us, self._shape, self._sizes
+        truth, max_samples, max_bytes = self.truth, self.max_samples, self.max_bytes
         for j in range(i, end):
             t = topic_index[j]
-            if t == self.truth:
+            if t == truth:
                 if sensor_us[j] < 0:  # placed on arrival: after every sample before it, as one by one
                     self.flush_all()
                 self._put_truth(j, shift_us)
@@ -513,10 +521,13 @@ class _Batches:
                 self.flush(t)
             if not pending:
                 since[t] = now_ns
+                due = now_ns + self.max_age_ns
+                if due < self.due_ns:
+                    self.due_ns = due
             pending.append(j)
             times[t].append((sensor_us[j] + shift_us) % _WRAP)
-            self.bytes[t] += len(base[j]) + 24
-            if ends[j] or len(pending) >= self.max_samples or self.bytes[t] >= self.max_bytes:
+            sizes[t] += size_of[j]
+            if ends[j] or len(pending) >= max_samples or sizes[t] >= max_bytes:
                 self.flush(t)
 
     def flush(self, t: int) -> None:
@@ -539,6 +550,10 @@ class _Batches:
         pending.clear()
         self.times[t] = []
         self.bytes[t] = 0
+        # The next due: the oldest of what is still pending (a drone has a few topics).
+        items, since = self.items, self.since
+        oldest = min((since[u] for u, p in enumerate(items) if p), default=None)
+        self.due_ns = _NEVER if oldest is None else oldest + self.max_age_ns
 
     def flush_all(self) -> None:
         for t in sorted((t for t, p in enumerate(self.items) if p), key=lambda t: self.since[t]):
@@ -566,6 +581,7 @@ class _Batches:
 
 
 _WRAP = 1 << 32
+_NEVER = 1 << 62
 
 
 def _hold_back(
