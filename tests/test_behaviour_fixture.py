@@ -1,6 +1,7 @@
 """The demo flights' per-epoch estimates, stored before the restructure, stay the same (to float32
 rounding): RDA and ARA, sensor and AHRS heading, streaming pair and whole model, through the offline runner
-(the live tracker's code path). These are the scalar path's (``--model distance``): pinned here, since the
+(the live tracker's code path), on both input kinds: one ImuSample per message and the replay's ImuBatches.
+These are the scalar path's (``--model distance``): pinned here, since the
 runtime's default became the displacement model (tests/test_displacement.py)."""
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import json
 import pytest
 from _runtime_support import FLIGHTS, ROOT, need_flight, need_models
 
+from runtime.core.batches import DEFAULT_BATCH
 from runtime.edge.inference import load_models
 from runtime.edge.runner import run_log_detailed
 
@@ -18,12 +20,14 @@ RUNS = json.loads(FIXTURE.read_text())["runs"]
 FLIGHT_OF = {"horizontal": "horizontal/path_04.mcap", "vertical": "vertical/path_09.mcap"}
 
 
+@pytest.mark.parametrize("batched", [False, True], ids=["single", "batched"])
 @pytest.mark.parametrize("key", sorted(RUNS))
-def test_estimates_equal_the_stored_ones(key: str) -> None:
+def test_estimates_equal_the_stored_ones(key: str, batched: bool) -> None:
     trajectory, mode, heading, how = key.split("/")
     log = need_flight(FLIGHTS / FLIGHT_OF[trajectory])
     models = load_models(need_models(), trajectory, streaming=how == "streaming", model="distance")
-    got = run_log_detailed(log, models, mode, heading=heading).estimates
+    batches = DEFAULT_BATCH if batched else None
+    got = run_log_detailed(log, models, mode, heading=heading, batches=batches).estimates
     want = RUNS[key]
     assert [e.epoch for e in got] == [w["epoch"] for w in want]
     for e, w in zip(got, want, strict=True):
