@@ -214,7 +214,9 @@ def test_c2_the_router_exits_within_2_s_under_load() -> None:
             assert slow.stdout is not None and slow.stdout.readline().strip() == "subscribed"
             config = ["--zenoh-config", str(CONFIGS / "client.json5"), "--connect", endpoint]
             drones = [a for d in ("a", "b", "c", "d") for a in ("--drone", d)]
-            replay = Proc(["replay", str(flight), "--max", *drones, *config])
+            # One sample a message (the contract's worst case): a slow subscriber's link fills by messages,
+            # and the replay's batches, 7 times fewer, take longer to fill it than this test waits.
+            replay = Proc(["replay", str(flight), "--max", "--single-samples", *drones, *config])
             procs.append(replay)
             time.sleep(4)  # the slow subscriber's link full: the router's sending to it blocks
             assert replay.proc.poll() is None  # held back by the stalled subscriber
