@@ -47,7 +47,7 @@ COMMAND_MODULES = (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from runtime.edge.replay_command import add_gnss_options, add_speed_options
+    from runtime.edge.replay_command import add_gnss_options, add_replay_options
 
     parser = argparse.ArgumentParser(
         prog="runtime",
@@ -185,7 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="LOG.mcap",
         help="replay this flight log in the same process, then print the summary against truth",
     )
-    add_speed_options(parser)
+    add_replay_options(parser)
     add_gnss_options(parser)
     zenoh_options(parser)
     parser.set_defaults(run=run_main)
@@ -228,6 +228,8 @@ def run_main(args: argparse.Namespace) -> int:
             speed=args.speed,
             max_speed=args.max_speed,
             gnss=gnss_plan(args),
+            single_samples=args.single_samples,
+            batch_max_age_s=args.batch_ms / 1e3,
         ),
         quiet=args.quiet,
         diagnostics=args.diagnostics,

@@ -1,5 +1,6 @@
 """The demo flights' per-epoch estimates, stored before the restructure, through the offline runner (the live
-tracker's code path): RDA and ARA, sensor and AHRS heading, streaming pair and whole model. These are the
+tracker's code path): RDA and ARA, sensor and AHRS heading, streaming pair and whole model, on both input kinds (one ImuSample per
+message and the replay's ImuBatches). These are the
 scalar path's (``--model distance``): pinned here, since the runtime's default became the displacement model
 (tests/test_displacement.py).
 
@@ -22,6 +23,7 @@ import numpy as np
 import pytest
 from _runtime_support import FLIGHTS, ROOT, need_flight, need_models
 
+from runtime.core.batches import DEFAULT_BATCH
 from runtime.edge.inference import load_models
 from runtime.edge.runner import run_log_detailed
 from runtime.flightlog import read_flight
@@ -32,14 +34,16 @@ FLIGHT_OF = {"horizontal": "horizontal/path_04.mcap", "vertical": "vertical/path
 ALIGNMENT_S = 5.0  # the stored runs' truth window
 
 
+@pytest.mark.parametrize("batched", [False, True], ids=["single", "batched"])
 @pytest.mark.parametrize("key", sorted(RUNS))
-def test_estimates_equal_the_stored_ones(key: str) -> None:
+def test_estimates_equal_the_stored_ones(key: str, batched: bool) -> None:
     from trainer.protocols import Truth, epochs_of, todays_rule
 
     trajectory, mode, heading, how = key.split("/")
     log = need_flight(FLIGHTS / FLIGHT_OF[trajectory])
     models = load_models(need_models(), trajectory, streaming=how == "streaming", model="distance")
-    got = run_log_detailed(log, models, mode, heading=heading).estimates
+    batches = DEFAULT_BATCH if batched else None
+    got = run_log_detailed(log, models, mode, heading=heading, batches=batches).estimates
     want = RUNS[key]
     assert [e.epoch for e in got] == [w["epoch"] for w in want]
     for e, w in zip(got, want, strict=True):

@@ -176,9 +176,12 @@ def test_two_runtimes_share_four_drones_behind_a_router_across_its_restart() -> 
     print(
         f"replay: {published} published, {unmatched} with no subscriber, runtimes received {received_inputs}"
     )
-    # At 4x, 0.1-0.6 s of outage is 4 drones x 480 samples/s x 4 x that; the samples in flight when the link
-    # dropped are lost uncounted (they had a subscriber when they were put).
-    assert unmatched > 100 and received_inputs <= published - unmatched
+    # At 4x, 0.1-0.6 s of outage is 4 drones x 4 IMUs x 20 batches/s x 4 x that; the messages in flight when
+    # the link dropped are lost uncounted (they had a subscriber when they were put). The other way round,
+    # the publisher learns that the link is back from a matching listener, a few ms after it is: what it
+    # put in between counts as unmatched and arrives all the same (measured: 8 messages, ~6 ms; allowed:
+    # 50 ms of it, 4 x 4 x 20 x 4 x 0.05 = 64 messages).
+    assert unmatched > 100 and received_inputs <= published - unmatched + 64
 
 
 SLOW_SUBSCRIBER = """
@@ -211,7 +214,9 @@ def test_c2_the_router_exits_within_2_s_under_load() -> None:
             assert slow.stdout is not None and slow.stdout.readline().strip() == "subscribed"
             config = ["--zenoh-config", str(CONFIGS / "client.json5"), "--connect", endpoint]
             drones = [a for d in ("a", "b", "c", "d") for a in ("--drone", d)]
-            replay = Proc(["replay", str(flight), "--max", *drones, *config])
+            # One sample a message (the contract's worst case): a slow subscriber's link fills by messages,
+            # and the replay's batches, 7 times fewer, take longer to fill it than this test waits.
+            replay = Proc(["replay", str(flight), "--max", "--single-samples", *drones, *config])
             procs.append(replay)
             time.sleep(4)  # the slow subscriber's link full: the router's sending to it blocks
             assert replay.proc.poll() is None  # held back by the stalled subscriber
@@ -325,7 +330,8 @@ def test_mutual_tls_and_access_control_with_the_shipped_configs(tmp_path: Path) 
     finally:
         for p in procs:
             p.kill()
-    assert inputs(got) == published > 19_000  # every sample and truth message of the flight, through mTLS
+    # Every message of the flight (its 19,202 IMU samples in batches, its truth fixes), through mTLS.
+    assert inputs(got) == published > 3000
     assert got["quadnet/drone1/position"] == counters_of(rt)["estimates"] >= 39  # not the bridge's 5
     assert got["quadnet/rogue/position"] == got["quadnet/rogue/status"] == 5, dict(got)
     assert got.get("quadnet/rogue/imu/1", 0) == got.get("quadnet/rogue/bridge/status", 0) == 0, dict(got)

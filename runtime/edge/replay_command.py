@@ -18,7 +18,8 @@ from runtime.edge.settings import DEFAULTS
 from runtime.edge.transport import open_session, plan_session
 
 
-def add_speed_options(parser: argparse.ArgumentParser) -> None:
+def add_replay_options(parser: argparse.ArgumentParser) -> None:
+    """How a replay plays (--speed / --max) and how it sends the IMU samples (batches or single)."""
     speed = parser.add_mutually_exclusive_group()
     speed.add_argument(
         "--speed",
@@ -29,6 +30,20 @@ def add_speed_options(parser: argparse.ArgumentParser) -> None:
     )
     speed.add_argument(
         "--max", action="store_true", dest="max_speed", help="as fast as the subscriber keeps up"
+    )
+    parser.add_argument(
+        "--single-samples",
+        action="store_true",
+        help="publish each IMU sample in its own ImuSample message (default: ImuBatch messages of up to "
+        "--batch-ms of one IMU's samples, ended right after the samples that reach an epoch's end, so that "
+        "no epoch waits for a batch)",
+    )
+    parser.add_argument(
+        "--batch-ms",
+        type=float,
+        default=DEFAULTS.replay.batch_max_age_s * 1e3,
+        metavar="MS",
+        help="a batch holds at most MS milliseconds of one IMU's samples (default %(default)g; at most 8)",
     )
 
 
@@ -83,7 +98,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="ID",
         help=f"drone id in the key expressions (repeatable; default {DEFAULTS.replay.drone_id})",
     )
-    add_speed_options(parser)
+    add_replay_options(parser)
     add_gnss_options(parser)
     parser.add_argument(
         "--stagger-s",
@@ -137,6 +152,8 @@ def run(args: argparse.Namespace) -> int:
         duration_s=args.duration_s,
         give_up_late_s=args.give_up_late_s,
         gnss=gnss_plan(args),
+        single_samples=args.single_samples,
+        batch_max_age_s=args.batch_ms / 1e3,
     )
     args.log = flight_log(args.log)  # a shipped flight by name (horizontal/path_04) after a pip install
     replay_topics(args.log)  # a bad log fails before the session opens
@@ -152,7 +169,8 @@ def run(args: argparse.Namespace) -> int:
     where = f"quadnet/{drones[0]}/" if len(drones) == 1 else f"{len(drones)} drones"
     log.log(
         logging.INFO if stats.delivered or not stats.published else logging.WARNING,
-        f"{how}: {stats.published} messages of {args.log} on {where} in {stats.wall_s:.2f} s"
+        f"{how}: {stats.published} messages{'' if settings.single_samples else ' (batched samples)'}"
+        f" of {args.log} on {where} in {stats.wall_s:.2f} s"
         f" (at worst {stats.max_late_s * 1e3:.1f} ms behind schedule); {undelivered_text(stats)}",
     )
     if caught:

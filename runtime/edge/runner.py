@@ -15,6 +15,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from proto.quadnet.v1.messages_pb2 import ImuBatch, ImuSample
+from runtime.core.batches import BatchSettings, batched
 from runtime.core.errors import QuadnetError
 from runtime.core.manifest import ANY_TRAJECTORY, TRAJECTORIES
 from runtime.core.protocols import FixSchedule, GnssPlan, plan_for_log
@@ -118,37 +120,30 @@ def run_log_detailed(
     look_ahead: LookAhead | None = None,
     model: str | None = None,
     gnss: GnssPlan | None = None,
+    batches: BatchSettings | None = None,
 ) -> RunResult:
     """Every epoch's estimate of a flight log (``models``: a loaded ModelSet, or the models directory and
     ``model`` the path to load from it: None the runtime's default; ``gnss``: the fixes fed, as
-    ``runtime.core.protocols.plan_for_log``)."""
+    ``runtime.core.protocols.plan_for_log``). ``batches``: the IMU samples in ImuBatches as ``runtime
+    replay`` publishes them (None: one ImuSample per message)."""
     meta = read_flight_meta(log_path)
     if not isinstance(models, ModelSet):
         models = load_models(models, trajectory_of(meta), precision, model=model)
     settings = settings or settings_for_log(meta, mode=mode, heading=heading)
     pipeline = OfflinePipeline(settings, models, look_ahead)
     decoder = pipeline.decoder
-    # As a replay stamps an imported flight's fixes (runtime.edge.replay): on the sensor clock.
-    imported = "recorded_by" not in meta
-    offset_s = float(meta.get("imu_to_truth_offset_s", 0.0))
     plan = plan_for_log(meta, gnss)
-    schedule = FixSchedule(plan)
-    for message in iter_messages(log_path):
-        schedule.start(message.log_time_ns)
-        if message.topic == TRUTH_TOPIC:
-            offset = schedule.fix(message.log_time_ns)
-            if offset is not None:
-                fix = message.message
-                if offset != (0.0, 0.0):
-                    fix = type(fix).FromString(fix.SerializeToString())
-                    fix.north_m += offset[0]
-                    fix.east_m += offset[1]
-                sensor_us = truth_sensor_time_us(message.log_time_ns, offset_s) if imported else None
-                decoder.truth_message(fix, sensor_us)
+    for topic, item in log_inputs(log_path, meta, settings.drone_id, batches, plan):
+        if topic == TRUTH_TOPIC:
+            decoder.truth_message(*item)
         else:
-            imu_id = imu_id_from_topic(message.topic)
-            if imu_id is not None:
-                decoder.imu_message(imu_id, message.message, stamp_ns=message.log_time_ns)
+            imu_id = imu_id_from_topic(topic)
+            if imu_id is None:
+                continue
+            if isinstance(item, ImuBatch):
+                decoder.imu_batch(imu_id, item)
+            else:
+                decoder.imu_message(imu_id, item, stamp_ns=item.timestamp_ns)
         pipeline.drain()
     pipeline.flush()
     return RunResult(pipeline.estimates, pipeline.counters, settings, models, plan)
@@ -247,6 +242,45 @@ def navigate(
     for name in ("gnss_fused", "gnss_rejected", "gnss_stale", "gnss_resets"):
         setattr(total, name, getattr(counters, name))
     return RunResult(estimates, total, settings, capture.models, plan, tuple(jumped), tuple(rejected))
+
+
+def log_inputs(
+    log_path: str | Path,
+    meta: dict,
+    drone_id: str,
+    batches: BatchSettings | None = None,
+    gnss: GnssPlan | None = None,
+) -> list[tuple[str, object]]:
+    """A flight log's inputs as a replay publishes them, in order: ("truth", (fix, its sensor time or
+    None)) and ("imu/K", ImuSample), stamped with their log times (as a replay at real time stamps them);
+    with ``batches`` the samples in ImuBatches where the replay's batching ends them (an untimed fix after
+    every pending batch: the runtime places it on arrival). ``gnss``: the fixes kept and moved (None: every
+    fix as it is)."""
+    imported = "recorded_by" not in meta  # as a replay stamps an imported flight's fixes: on the sensor clock
+    offset_s = float(meta.get("imu_to_truth_offset_s", 0.0))
+    schedule = FixSchedule(gnss or GnssPlan())
+    stream: list[tuple[str, object, int]] = []
+    for message in iter_messages(log_path):
+        msg = message.message
+        schedule.start(message.log_time_ns)
+        if message.topic == TRUTH_TOPIC:
+            offset = schedule.fix(message.log_time_ns)
+            if offset is None:
+                continue
+            if offset != (0.0, 0.0):
+                msg = type(msg).FromString(msg.SerializeToString())
+                msg.north_m += offset[0]
+                msg.east_m += offset[1]
+            sensor_us = truth_sensor_time_us(message.log_time_ns, offset_s) if imported else None
+            stream.append((message.topic, (msg, sensor_us), message.log_time_ns))
+        elif imu_id_from_topic(message.topic) is not None:
+            sample = ImuSample.FromString(msg.SerializeToString())  # (a log's own schema's class)
+            sample.timestamp_ns = message.log_time_ns
+            sample.drone_id = drone_id
+            stream.append((message.topic, sample, message.log_time_ns))
+    if batches is None:
+        return [(topic, item) for topic, item, _ in stream]
+    return batched(stream, batches, flush_before=lambda topic, item: item[1] is None)  # type: ignore[index]
 
 
 def summarize(log_path: str | Path, result: RunResult) -> Summary:
