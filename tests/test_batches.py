@@ -24,7 +24,7 @@ from runtime.core.windows import DEFAULT_WINDOW
 from runtime.edge.codec import Decoder
 from runtime.edge.diagnostics import DROP_REASONS, Counters
 from runtime.edge.inference import ModelSet, load_models
-from runtime.edge.navigator import track_of
+from runtime.edge.navigation.navigator import track_of
 from runtime.edge.runner import log_inputs, run_log_detailed, settings_for_log
 from runtime.edge.settings import DEFAULTS
 from runtime.edge.tracker import ClosedEpoch, EpochHead, LookAhead, Tracker
