@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 EPOCH_TOL_M = 1e-5
 POSITION_TOL_M = 1e-4
 # On the displacement path the heading is psi + angle(g), g fitted to the alignment epochs' predicted
-# vectors (the navigation filter, runtime.edge.navigation): 1e-5 m on a ~1 m epoch turns it by ~1e-5 rad (6e-4 deg).
+# vectors (runtime.edge.navigation): 1e-5 m on a ~1 m epoch turns it by ~1e-5 rad (6e-4 deg).
 HEADING_TOL_DEG = 1e-3
 MODELS = ROOT / "models"
 FLIGHTS = ROOT / "data" / "flights"

@@ -1,7 +1,8 @@
 """The demo flights' per-epoch estimates, stored before the restructure, through the offline runner (the live
 tracker's code path): RDA and ARA, sensor and AHRS heading, streaming pair and whole model, on both input
 kinds (one ImuSample per message and the replay's ImuBatches). These are the scalar path's (``--model
-distance``): pinned here, since the runtime's default became the displacement model (tests/test_displacement.py).
+distance``): pinned here, since the runtime's default became the displacement model
+(tests/test_displacement.py).
 
 What the navigation filter (issue 18) changed, deliberately, and how each part is still held:
 

@@ -8,7 +8,7 @@ circular mean: raw yaw angles are never averaged.
 - ``SensorHeading``: the sensors' own orientation (``euler_deg`` yaw or ``quat``).
 - ``AhrsHeading``: an imufusion AHRS per sensor on gyro + accelerometer (no magnetometer), same combination.
 
-Both give a heading *relative to the start*; the navigation filter (``runtime.edge.navigation``) aligns it to the truth's course
+Both give a heading *relative to the start*; ``runtime.edge.navigation`` aligns it to the truth's course
 over the first seconds, or to ``reference_deg`` (the sensors' own magnetic heading at start) when there is
 no truth.
 """

@@ -170,7 +170,7 @@ def truth_deltas(
 #     forward - i left = D exp(-i (psi + c)),   up = the height change,
 #
 # and the runtime rotates a prediction back with exp(i (psi + g)), g its alignment on the first seconds of
-# truth (the navigation filter, ``runtime.edge.navigation``): with perfect labels g = c and the truth comes back exactly.
+# truth (``runtime.edge.navigation``): with perfect labels g = c and the truth comes back exactly.
 
 DISPLACEMENT = "displacement"
 DISPLACEMENT_AXES = ("forward", "left", "up")
