@@ -24,30 +24,30 @@ from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
-from runtime import version_line
-from runtime.core import shipped
-from runtime.core.errors import QuadnetError
-from runtime.core.frames import GeodeticOrigin
-from runtime.core.manifest import TRAJECTORIES
-from runtime.core.windows import MODES
-from runtime.edge import logs
-from runtime.edge.arguments import show_defaults, zenoh_options, zenoh_settings
-from runtime.edge.process import EXIT_INTERRUPTED
-from runtime.edge.settings import DEFAULTS, HEADINGS, MODELS, RunSettings, ViewSettings
+from quadnet.runtime import version_line
+from quadnet.runtime.core import shipped
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.frames import GeodeticOrigin
+from quadnet.runtime.core.manifest import TRAJECTORIES
+from quadnet.runtime.core.windows import MODES
+from quadnet.runtime.edge import logs
+from quadnet.runtime.edge.arguments import show_defaults, zenoh_options, zenoh_settings
+from quadnet.runtime.edge.process import EXIT_INTERRUPTED
+from quadnet.runtime.edge.settings import DEFAULTS, HEADINGS, MODELS, RunSettings, ViewSettings
 
 # subcommand module -> each defines register(subparsers) and sets args.run
 COMMAND_MODULES = (
-    "runtime.edge.replay_command",
-    "runtime.edge.router_command",
-    "runtime.bench.command",
-    "runtime.bridge.command",
-    "runtime.edge.recover_command",
-    "runtime.mavlink.command",
+    "quadnet.runtime.edge.replay_command",
+    "quadnet.runtime.edge.router_command",
+    "quadnet.runtime.bench.command",
+    "quadnet.runtime.bridge.command",
+    "quadnet.runtime.edge.recover_command",
+    "quadnet.runtime.mavlink.command",
 )
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from runtime.edge.replay_command import add_gnss_options, add_replay_options
+    from quadnet.runtime.edge.replay_command import add_gnss_options, add_replay_options
 
     parser = argparse.ArgumentParser(
         prog="runtime",
@@ -201,8 +201,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_main(args: argparse.Namespace) -> int:
-    from runtime.edge.replay_command import gnss_plan
-    from runtime.edge.service import run_service
+    from quadnet.runtime.edge.replay_command import gnss_plan
+    from quadnet.runtime.edge.service import run_service
 
     if gnss_plan(args) is not None and args.replay is None:
         raise QuadnetError(

@@ -14,13 +14,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from proto.quadnet.v1.messages_pb2 import BridgeStatus, ImuBatch, ImuSample, PositionEstimate
-from runtime.bridge.emulation.fake_dot import Rows
-from runtime.core.batches import samples_of
-from runtime.core.timebase import nearest_branch_us
-from runtime.core.topics import imu_id_from_topic
-from runtime.edge.settings import ZenohSettings
-from runtime.edge.transport import encoding_of, free_port, open_session, plan_session
+from quadnet.contract.messages_pb2 import BridgeStatus, ImuBatch, ImuSample, PositionEstimate
+from quadnet.runtime.bridge.emulation.fake_dot import Rows
+from quadnet.runtime.core.batches import samples_of
+from quadnet.runtime.core.timebase import nearest_branch_us
+from quadnet.runtime.core.topics import imu_id_from_topic
+from quadnet.runtime.edge.settings import ZenohSettings
+from quadnet.runtime.edge.transport import encoding_of, free_port, open_session, plan_session
 
 BATCH = encoding_of(ImuBatch)
 

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.core.contract import PREFIX, ROLES, file_of, metadata
-from runtime.core.manifest import ModelEntry
-from runtime.edge.inference import MAX_IR, onnx_session
+from quadnet.runtime.core.contract import PREFIX, ROLES, file_of, metadata
+from quadnet.runtime.core.manifest import ModelEntry
+from quadnet.runtime.edge.inference import MAX_IR, onnx_session
 
 
 def roles(entry: ModelEntry) -> tuple[str, ...]:

@@ -17,16 +17,16 @@ from pathlib import Path
 
 import pytest
 
-from runtime.edge.diagnostics import read_record
+from quadnet.runtime.edge.diagnostics import read_record
 
 ROOT = Path(__file__).resolve().parents[1]
 # Whether an epoch is finished by the streaming close graph or by the whole graph depends on the arrival
-# timing (runtime.edge.tracker.LookAhead); the two agree to float32 rounding (measured <= 1e-6 m per epoch),
-# so runs are compared to these tolerances, not bit for bit.
+# timing (quadnet.runtime.edge.tracker.LookAhead); the two agree to float32 rounding (measured <= 1e-6 m per
+# epoch), so runs are compared to these tolerances, not bit for bit.
 EPOCH_TOL_M = 1e-5
 POSITION_TOL_M = 1e-4
 # On the displacement path the heading is psi + angle(g), g fitted to the alignment epochs' predicted
-# vectors (runtime.edge.navigation): 1e-5 m on a ~1 m epoch turns it by ~1e-5 rad (6e-4 deg).
+# vectors (quadnet.runtime.edge.navigation): 1e-5 m on a ~1 m epoch turns it by ~1e-5 rad (6e-4 deg).
 HEADING_TOL_DEG = 1e-3
 MODELS = ROOT / "models"
 FLIGHTS = ROOT / "data" / "flights"
@@ -51,8 +51,8 @@ def manifest(models_dir: Path) -> dict:
 
 
 class Proc:
-    """A child process (``python -m runtime.cli ...``) whose output lines are collected as they come. A
-    runtime (no subcommand) writes its diagnostics record to ``diagnostics_path``."""
+    """A child process (``python -m quadnet.runtime.cli ...``) whose output lines are collected as they come.
+    A runtime (no subcommand) writes its diagnostics record to ``diagnostics_path``."""
 
     def __init__(self, args: Sequence[str], env: dict[str, str] | None = None, cwd: Path = ROOT) -> None:
         self.args = list(args)
@@ -66,7 +66,7 @@ class Proc:
             atexit.register(self.diagnostics_path.unlink, missing_ok=True)
             self.args += ["--diagnostics", name]
         self.proc = subprocess.Popen(
-            [sys.executable, "-u", "-m", "runtime.cli", *self.args],
+            [sys.executable, "-u", "-m", "quadnet.runtime.cli", *self.args],
             cwd=cwd,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,

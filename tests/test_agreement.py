@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime.edge.agreement import Agreement
+from quadnet.runtime.edge.agreement import Agreement
 
 
 def _reference(

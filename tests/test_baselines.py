@@ -1,5 +1,5 @@
-"""Epoch labels and baselines (runtime.core.labels, trainer.baselines, .strapdown) on the real logs in
-data/flights."""
+"""Epoch labels and baselines (quadnet.runtime.core.labels, quadnet.trainer.baselines, .strapdown) on the real
+logs in data/flights."""
 
 from __future__ import annotations
 
@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.core.errors import QuadnetError
-from runtime.core.flight import FlightLog
-from runtime.core.labels import epoch_labels
-from runtime.core.scoring import metrics
-from runtime.flightlog import read_flight
-from trainer.baselines import (
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.flight import FlightLog
+from quadnet.runtime.core.labels import epoch_labels
+from quadnet.runtime.core.scoring import metrics
+from quadnet.runtime.flightlog import read_flight
+from quadnet.trainer.baselines import (
     QdrParams,
     constant_baseline,
     find_peaks,
@@ -22,7 +22,7 @@ from trainer.baselines import (
     qdr_predict,
     weinberg_features,
 )
-from trainer.strapdown import ins_table, strapdown_ins
+from quadnet.trainer.strapdown import ins_table, strapdown_ins
 
 FLIGHTS = Path(__file__).resolve().parents[1] / "data" / "flights"
 TINY_GRID = {"smooth_s": (0.1, 0.25), "min_peak_distance_s": (0.8, 1.6), "min_height_mps2": (0.0,)}

@@ -15,20 +15,27 @@ from _runtime_support import FLIGHTS, HORIZONTAL_04, need_flight, need_models
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from proto.quadnet.v1.messages_pb2 import ImuBatch, ImuSample, Quaternion, Vector3
-from runtime.core.batches import DEFAULT_BATCH, BatchPolicy, BatchSettings, batch_of, batched, samples_of
-from runtime.core.errors import QuadnetError
-from runtime.core.scoring import evaluate, format_summary
-from runtime.core.topics import imu_id_from_topic
-from runtime.core.windows import DEFAULT_WINDOW
-from runtime.edge.codec import Decoder
-from runtime.edge.diagnostics import DROP_REASONS, Counters
-from runtime.edge.inference import ModelSet, load_models
-from runtime.edge.navigation.navigator import track_of
-from runtime.edge.runner import log_inputs, run_log_detailed, settings_for_log
-from runtime.edge.settings import DEFAULTS
-from runtime.edge.tracker import ClosedEpoch, EpochHead, LookAhead, Tracker
-from runtime.flightlog import (
+from quadnet.contract.messages_pb2 import ImuBatch, ImuSample, Quaternion, Vector3
+from quadnet.runtime.core.batches import (
+    DEFAULT_BATCH,
+    BatchPolicy,
+    BatchSettings,
+    batch_of,
+    batched,
+    samples_of,
+)
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.scoring import evaluate, format_summary
+from quadnet.runtime.core.topics import imu_id_from_topic
+from quadnet.runtime.core.windows import DEFAULT_WINDOW
+from quadnet.runtime.edge.codec import Decoder
+from quadnet.runtime.edge.diagnostics import DROP_REASONS, Counters
+from quadnet.runtime.edge.inference import ModelSet, load_models
+from quadnet.runtime.edge.navigation.navigator import track_of
+from quadnet.runtime.edge.runner import log_inputs, run_log_detailed, settings_for_log
+from quadnet.runtime.edge.settings import DEFAULTS
+from quadnet.runtime.edge.tracker import ClosedEpoch, EpochHead, LookAhead, Tracker
+from quadnet.runtime.flightlog import (
     FLIGHT_METADATA,
     FlightLogWriter,
     encode_metadata,

@@ -10,8 +10,8 @@ What the navigation filter (issue 18) changed, deliberately, and how each part i
 - the relative heading (the sensors' heading the model's frame turns with): the published heading minus the
   filter's angle is the stored heading minus one constant per run (the stored run's 5 s alignment offset);
 - the stored positions were the 5 s alignment's; the filter's differ. "Today's rule", the evaluation's
-  baseline (``trainer.protocols.todays_rule``), recomputes them from this run's published outputs and the
-  flight's truth: to 1e-4 m, so the baseline the protocol tables compare against is the runtime before;
+  baseline (``quadnet.trainer.protocols.todays_rule``), recomputes them from this run's published outputs and
+  the flight's truth: to 1e-4 m, so the baseline the protocol tables compare against is the runtime before;
 - the stored status said "aligning" for the first 5 s; the filter says that in ``source`` instead.
 """
 
@@ -23,10 +23,10 @@ import numpy as np
 import pytest
 from _runtime_support import FLIGHTS, ROOT, need_flight, need_models
 
-from runtime.core.batches import DEFAULT_BATCH
-from runtime.edge.inference import load_models
-from runtime.edge.runner import run_log_detailed
-from runtime.flightlog import read_flight
+from quadnet.runtime.core.batches import DEFAULT_BATCH
+from quadnet.runtime.edge.inference import load_models
+from quadnet.runtime.edge.runner import run_log_detailed
+from quadnet.runtime.flightlog import read_flight
 
 FIXTURE = ROOT / "tests" / "fixtures" / "estimates" / "demo_estimates.json"
 RUNS = json.loads(FIXTURE.read_text())["runs"]
@@ -37,7 +37,7 @@ ALIGNMENT_S = 5.0  # the stored runs' truth window
 @pytest.mark.parametrize("batched", [False, True], ids=["single", "batched"])
 @pytest.mark.parametrize("key", sorted(RUNS))
 def test_estimates_equal_the_stored_ones(key: str, batched: bool) -> None:
-    from trainer.protocols import Truth, epochs_of, todays_rule
+    from quadnet.trainer.protocols import Truth, epochs_of, todays_rule
 
     trajectory, mode, heading, how = key.split("/")
     log = need_flight(FLIGHTS / FLIGHT_OF[trajectory])

@@ -13,7 +13,7 @@ from pathlib import Path
 from _runtime_support import ROOT
 
 BENCH = ROOT / "runtime" / "bench"
-BENCH_MODULES = sorted(f"runtime.bench.{p.stem}" for p in BENCH.glob("*.py") if p.stem != "__init__")
+BENCH_MODULES = sorted(f"quadnet.runtime.bench.{p.stem}" for p in BENCH.glob("*.py") if p.stem != "__init__")
 SERVICE_PACKAGES = ("runtime/edge", "runtime/core", "runtime/flightlog")
 
 
@@ -42,13 +42,13 @@ def test_no_service_module_imports_the_bench() -> None:
     assert len(files) > 25
     offenders = {
         str(p.relative_to(ROOT)): sorted(
-            n for n in imported_names(p) if n.split(".")[:2] == ["runtime", "bench"]
+            n for n in imported_names(p) if n.split(".")[:3] == ["quadnet", "runtime", "bench"]
         )
         for p in files
     }
     assert not {p: n for p, n in offenders.items() if n}
     # the check sees imports at all: the service's modules import one another
-    assert "runtime.edge.worker" in imported_names(ROOT / "runtime" / "edge" / "service.py")
+    assert "quadnet.runtime.edge.worker" in imported_names(ROOT / "runtime" / "edge" / "service.py")
 
 
 def test_the_runtime_process_loads_only_the_bench_subcommand_registration() -> None:
@@ -61,21 +61,24 @@ def test_the_runtime_process_loads_only_the_bench_subcommand_registration() -> N
     code = (
         "import importlib, sys\n"
         f"for name in {modules!r}: importlib.import_module(name)\n"
-        "from runtime.cli import build_parser\n"
+        "from quadnet.runtime.cli import build_parser\n"
         "build_parser()\n"
-        "print(sorted(m for m in sys.modules if m.startswith(('runtime.bench', 'trainer', 'torch'))))\n"
+        "prefixes = ('quadnet.runtime.bench', 'quadnet.trainer', 'torch')\n"
+        "print(sorted(m for m in sys.modules if m.startswith(prefixes)))\n"
     )
-    assert run_python(code) == str(["runtime.bench", "runtime.bench.command"])
+    assert run_python(code) == str(["quadnet.runtime.bench", "quadnet.runtime.bench.command"])
 
 
 def test_the_bench_modules_and_the_torch_bench_module_never_import_torch() -> None:
-    assert {"runtime.bench.command", "runtime.bench.scenario", "runtime.bench.subscriber"} <= set(
-        BENCH_MODULES
-    )
+    assert {
+        "quadnet.runtime.bench.command",
+        "quadnet.runtime.bench.scenario",
+        "quadnet.runtime.bench.subscriber",
+    } <= set(BENCH_MODULES)
     code = (
         "import importlib, sys\n"
-        f"for name in {[*BENCH_MODULES, 'trainer.torch_bench']!r}: importlib.import_module(name)\n"
-        "assert 'trainer.torch_bench' in sys.modules\n"
+        f"for name in {[*BENCH_MODULES, 'quadnet.trainer.torch_bench']!r}: importlib.import_module(name)\n"
+        "assert 'quadnet.trainer.torch_bench' in sys.modules\n"
         "print(sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.'))[:3])\n"
     )
     assert run_python(code) == "[]"
@@ -86,8 +89,8 @@ def test_without_torch_the_comparison_is_skipped_with_a_line(tmp_path: Path) -> 
         "import json, sys\n"
         "from pathlib import Path\n"
         "sys.modules['torch'] = None  # as on the edge install: torch cannot be imported\n"
-        "from runtime.bench.inference_timing import torch_vs_onnxruntime\n"
-        "from runtime.bench.plan import QUICK\n"
+        "from quadnet.runtime.bench.inference_timing import torch_vs_onnxruntime\n"
+        "from quadnet.runtime.bench.plan import QUICK\n"
         f"print(json.dumps(torch_vs_onnxruntime([], QUICK, Path({str(tmp_path)!r}))))\n"
     )
     result = json.loads(run_python(code))

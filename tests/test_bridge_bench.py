@@ -1,6 +1,6 @@
-"""`runtime bench`'s bridge part (runtime.bench.bridge) in its quick mode: four emulated DOTs at 60 Hz in real
-time, the emulation alone and with the bridge publishing to a subscriber process. Checks that every figure
-is measured and consistent, not how fast it is (speed targets are the benchmark's)."""
+"""`runtime bench`'s bridge part (quadnet.runtime.bench.bridge) in its quick mode: four emulated DOTs at 60 Hz
+in real time, the emulation alone and with the bridge publishing to a subscriber process. Checks that every
+figure is measured and consistent, not how fast it is (speed targets are the benchmark's)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import math
 
 from _runtime_support import HORIZONTAL_04, need_flight
 
-from runtime.bench.bridge import bridge_figures, format_line
+from quadnet.runtime.bench.bridge import bridge_figures, format_line
 
 
 def test_bridge_figures_quick() -> None:

@@ -20,12 +20,18 @@ import pytest
 from _bridge_support import check_stream, collector, endpoint
 from _runtime_support import ROOT, Proc, counters_of, need_models
 
-from proto.quadnet.v1.messages_pb2 import BridgeSensorStatus, ImuSample, Vector3
-from runtime.bridge.emulation.world import MACS, rows_from_log
-from runtime.core.topics import imu_topic
-from runtime.edge.runner import run_log_detailed
-from runtime.edge.transport import free_port
-from runtime.flightlog import FLIGHT_METADATA, FlightLogWriter, encode_metadata, message_counts, read_flight
+from quadnet.contract.messages_pb2 import BridgeSensorStatus, ImuSample, Vector3
+from quadnet.runtime.bridge.emulation.world import MACS, rows_from_log
+from quadnet.runtime.core.topics import imu_topic
+from quadnet.runtime.edge.runner import run_log_detailed
+from quadnet.runtime.edge.transport import free_port
+from quadnet.runtime.flightlog import (
+    FLIGHT_METADATA,
+    FlightLogWriter,
+    encode_metadata,
+    message_counts,
+    read_flight,
+)
 
 SESSION = ROOT / "data" / "xsens" / "20220707_111109.mcap"
 DRONE = "live"
@@ -225,9 +231,10 @@ def _run(code: str) -> subprocess.CompletedProcess:
 def test_the_runtime_never_imports_the_bridge_libraries_and_a_missing_extra_is_one_line() -> None:
     clean = _run(
         "import sys, contextlib, io\n"
-        "import runtime, runtime.cli, runtime.bridge.command, runtime.bridge.protocol\n"
-        "import runtime.bridge.timebase, runtime.bridge.settings, runtime.bridge.output\n"
-        "from runtime.cli import main\n"
+        "import quadnet.runtime, quadnet.runtime.cli, quadnet.runtime.bridge.command\n"
+        "import quadnet.runtime.bridge.protocol, quadnet.runtime.bridge.timebase\n"
+        "import quadnet.runtime.bridge.settings, quadnet.runtime.bridge.output\n"
+        "from quadnet.runtime.cli import main\n"
         "with contextlib.redirect_stdout(io.StringIO()) as out:\n"
         "    try:\n"
         "        main(['bridge', '--help'])\n"
@@ -241,7 +248,7 @@ def test_the_runtime_never_imports_the_bridge_libraries_and_a_missing_extra_is_o
     missing = _run(
         "import sys\n"
         "sys.modules['bleak'] = None  # as if the bridge extra were not installed\n"
-        "from runtime.cli import main\n"
+        "from quadnet.runtime.cli import main\n"
         f"sys.exit(main(['bridge', '--sensor', '1={MACS[0]}']))\n"
     )
     assert missing.returncode == 2
@@ -275,7 +282,7 @@ def test_bad_arguments_are_one_clear_line(tmp_path: Path) -> None:
     }
     for args, needle in cases.items():
         p = subprocess.run(
-            [sys.executable, "-m", "runtime.cli", "bridge", *args],
+            [sys.executable, "-m", "quadnet.runtime.cli", "bridge", *args],
             cwd=ROOT,
             capture_output=True,
             text=True,
@@ -291,7 +298,7 @@ def test_bad_arguments_are_one_clear_line(tmp_path: Path) -> None:
 )
 def test_without_bluetooth_the_bridge_says_so_in_one_line() -> None:
     p = subprocess.run(
-        [sys.executable, "-m", "runtime.cli", "bridge", "--sensor", f"1={MACS[0]}"],
+        [sys.executable, "-m", "quadnet.runtime.cli", "bridge", "--sensor", f"1={MACS[0]}"],
         cwd=ROOT,
         capture_output=True,
         text=True,

@@ -1,7 +1,7 @@
-"""The bridge (runtime.bridge.bridge) on an emulated radio, faults injected by the fake DOTs: four fakes
-replay a recorded session (data/xsens, 60 Hz) five times faster than real time; the bridge publishes over real
-Zenoh on 127.0.0.1 to this test's subscriber. Each fault gives its documented behaviour and counters, and
-no sample is published twice or out of order."""
+"""The bridge (quadnet.runtime.bridge.bridge) on an emulated radio, faults injected by the fake DOTs: four
+fakes replay a recorded session (data/xsens, 60 Hz) five times faster than real time; the bridge publishes
+over real Zenoh on 127.0.0.1 to this test's subscriber. Each fault gives its documented behaviour and
+counters, and no sample is published twice or out of order."""
 
 from __future__ import annotations
 
@@ -12,15 +12,15 @@ import numpy as np
 import pytest
 from _bridge_support import check_stream, collector, endpoint
 
-from proto.quadnet.v1.messages_pb2 import BridgeSensorStatus
-from runtime.bridge.bridge import Bridge
-from runtime.bridge.emulation.fake_dot import Faults
-from runtime.bridge.emulation.world import MACS, FakeSpec, World, rows_from_log, synthetic_rows
-from runtime.bridge.output import Publishers
-from runtime.bridge.settings import BridgeSettings, SensorSpec
-from runtime.bridge.timebase import WRAP
-from runtime.edge.settings import ZenohSettings
-from runtime.edge.transport import open_session, plan_session
+from quadnet.contract.messages_pb2 import BridgeSensorStatus
+from quadnet.runtime.bridge.bridge import Bridge
+from quadnet.runtime.bridge.emulation.fake_dot import Faults
+from quadnet.runtime.bridge.emulation.world import MACS, FakeSpec, World, rows_from_log, synthetic_rows
+from quadnet.runtime.bridge.output import Publishers
+from quadnet.runtime.bridge.settings import BridgeSettings, SensorSpec
+from quadnet.runtime.bridge.timebase import WRAP
+from quadnet.runtime.edge.settings import ZenohSettings
+from quadnet.runtime.edge.transport import open_session, plan_session
 
 ROOT = Path(__file__).resolve().parents[1]
 SESSION = ROOT / "data" / "xsens" / "20220707_111437.mcap"

@@ -1,6 +1,6 @@
-"""The DOT protocol codec (runtime.bridge.protocol) against the specification: payloads packed with struct
-from known values, the message service's own example byte strings (XD0506P rev C 5.2-5.4, rev F 5.3), the
-checksum rule, device control/info/report, and quaternion -> Euler against the sensors' own Euler output
+"""The DOT protocol codec (quadnet.runtime.bridge.protocol) against the specification: payloads packed with
+struct from known values, the message service's own example byte strings (XD0506P rev C 5.2-5.4, rev F 5.3),
+the checksum rule, device control/info/report, and quaternion -> Euler against the sensors' own Euler output
 in data/xsens."""
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.bridge import protocol as P
-from runtime.core.errors import QuadnetError
+from quadnet.runtime.bridge import protocol as P
+from quadnet.runtime.core.errors import QuadnetError
 
 ROOT = Path(__file__).resolve().parents[1]
 XSENS = ROOT / "data" / "xsens" / "20220707_111109.mcap"
@@ -198,8 +198,8 @@ def test_quaternion_to_euler_against_the_sensors_own_euler() -> None:
     payload carries them) within the float32 rounding."""
     if not XSENS.is_file():
         pytest.skip(f"{XSENS} is missing")
-    from runtime.bridge.emulation.world import quat_from_euler_deg
-    from runtime.flightlog import read_flight
+    from quadnet.runtime.bridge.emulation.world import quat_from_euler_deg
+    from quadnet.runtime.flightlog import read_flight
 
     flight = read_flight(XSENS)
     worst64 = worst32 = 0.0

@@ -1,6 +1,6 @@
-"""The bridge's common time base (runtime.bridge.timebase): unwrap at 2^32, reboot re-base, packet counter
-and gaps, one clock for synced and unsynced sensors, on simulated BLE arrivals (latency 7.5 ms + exp(5 ms),
-5 % bursts to 30 ms, clock drift) with known sample times."""
+"""The bridge's common time base (quadnet.runtime.bridge.timebase): unwrap at 2^32, reboot re-base, packet
+counter and gaps, one clock for synced and unsynced sensors, on simulated BLE arrivals (latency 7.5 ms + exp(5
+ms), 5 % bursts to 30 ms, clock drift) with known sample times."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from runtime.bridge.timebase import WRAP, Stamped, TimeBase
+from quadnet.runtime.bridge.timebase import WRAP, Stamped, TimeBase
 
 RATE = 60
 PERIOD_US = 1e6 / RATE

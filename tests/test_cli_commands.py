@@ -13,11 +13,11 @@ from pathlib import Path
 
 import pytest
 
-import runtime.cli
-import trainer.cli
+import quadnet.runtime.cli
+import quadnet.trainer.cli
 
 ROOT = Path(__file__).resolve().parents[1]
-PARSERS = {"trainer": trainer.cli.build_parser, "runtime": runtime.cli.build_parser}
+PARSERS = {"trainer": quadnet.trainer.cli.build_parser, "runtime": quadnet.runtime.cli.build_parser}
 # command -> the tests that run it through its entry point (main([...]) in-process, or a subprocess)
 COMMAND_TESTS: dict[str, tuple[str, ...]] = {
     "trainer import-dataset": (

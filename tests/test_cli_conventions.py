@@ -17,10 +17,10 @@ from pathlib import Path
 import pytest
 from _runtime_support import HORIZONTAL_04, ROOT, Proc, need_flight, need_models
 
-import runtime.cli
-import trainer.cli
+import quadnet.runtime.cli
+import quadnet.trainer.cli
 
-PARSERS = {"runtime": runtime.cli.build_parser, "trainer": trainer.cli.build_parser}
+PARSERS = {"runtime": quadnet.runtime.cli.build_parser, "trainer": quadnet.trainer.cli.build_parser}
 
 
 def options(parser: argparse.ArgumentParser, name: str) -> Iterator[tuple[str, argparse.Action]]:
@@ -59,18 +59,20 @@ def test_version(tool: str) -> None:
 
 
 def test_runtime_usage_shows_the_subcommand_as_optional() -> None:
-    usage = runtime.cli.build_parser().format_usage()
+    usage = quadnet.runtime.cli.build_parser().format_usage()
     first, second = usage.splitlines()[:2]
     assert first.startswith("usage: runtime [OPTIONS] ") and "COMMAND" not in first
     assert second.split()[:3] == ["runtime", "COMMAND", "[OPTIONS]"]
-    bench = python("-m", "runtime.cli", "bench", "--help").stdout
+    bench = python("-m", "quadnet.runtime.cli", "bench", "--help").stdout
     assert "``" not in bench and "runtime bench:" in bench  # no reStructuredText marks
 
 
 def test_runtime_usage_line_names_every_subcommand() -> None:
-    result = python("-m", "runtime.cli", "--help")
+    result = python("-m", "quadnet.runtime.cli", "--help")
     usage = result.stdout.split("\n\n")[0]  # the usage block, before the description
-    (sub,) = (a for a in runtime.cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    (sub,) = (
+        a for a in quadnet.runtime.cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction)
+    )
     assert result.returncode == 0 and len(sub.choices) >= 6
     for name in sub.choices:
         assert re.search(rf"\b{name}\b", usage), (name, usage)
@@ -82,7 +84,7 @@ def hidden(*modules: str) -> str:
         "import sys\n"
         f"for name in {list(modules)!r}:\n"
         "    sys.modules[name] = None\n"
-        "from trainer.cli import main\n"
+        "from quadnet.trainer.cli import main\n"
         "sys.exit(main(sys.argv[1:]))\n"
     )
 
@@ -109,11 +111,11 @@ def test_a_trainer_command_on_the_edge_install_names_the_train_extra(args: list[
 @pytest.mark.parametrize(
     "argv",
     [
-        ["-m", "runtime.cli", "--mode", "nope"],
-        ["-m", "runtime.cli", "replay"],
-        ["-m", "runtime.cli", "--models", "no-such-dir"],
-        ["-m", "trainer.cli"],
-        ["-m", "trainer.cli", "train", "D9", "distance"],
+        ["-m", "quadnet.runtime.cli", "--mode", "nope"],
+        ["-m", "quadnet.runtime.cli", "replay"],
+        ["-m", "quadnet.runtime.cli", "--models", "no-such-dir"],
+        ["-m", "quadnet.trainer.cli"],
+        ["-m", "quadnet.trainer.cli", "train", "D9", "distance"],
     ],
 )
 def test_usage_and_input_errors_exit_2(argv: list[str]) -> None:
@@ -152,7 +154,7 @@ def test_sigint_interrupts_a_trainer_command_with_130(tmp_path: Path) -> None:
     args = ["train", "D1", "distance", "--config", "tiny", "--epochs", "500", "--runs", str(tmp_path)]
     args += ["--flights", str(flights.parent)]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "trainer.cli", *args], cwd=ROOT, stderr=subprocess.PIPE, text=True
+        [sys.executable, "-m", "quadnet.trainer.cli", *args], cwd=ROOT, stderr=subprocess.PIPE, text=True
     )
     err: list[str] = []
     reader = threading.Thread(target=lambda: err.extend(iter(lambda: proc.stderr.read(1), "")), daemon=True)

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuSample, PositionEstimate
-from runtime.core import topics as contract
+from quadnet.contract.messages_pb2 import GroundTruth, ImuSample, PositionEstimate
+from quadnet.runtime.core import topics as contract
 
 ROOT = Path(__file__).resolve().parents[1]
 PROTO_DIR = ROOT / "proto"

@@ -15,20 +15,20 @@ import numpy as np
 import pytest
 from _runtime_support import FLIGHTS, HORIZONTAL_04, Proc, need_flight, need_models
 
-from proto.quadnet.v1.messages_pb2 import PositionEstimate
-from runtime.core.errors import QuadnetError
-from runtime.core.labels import DISPLACEMENT, DISPLACEMENT_FRAME, displacement_labels, truth_deltas
-from runtime.core.manifest import DISPLACEMENT_COLUMNS, read_manifest
-from runtime.core.timebase import truth_times_s
-from runtime.core.windows import DEFAULT_WINDOW
-from runtime.edge.codec import to_message
-from runtime.edge.inference import load_models
-from runtime.edge.navigation.displacement import vector_motion
-from runtime.edge.navigation.distance import distance_motion
-from runtime.edge.navigation.state import NavigationFilter
-from runtime.edge.runner import run_log_detailed, settings_for_log, summarize
-from runtime.edge.settings import DEFAULTS, NavigationSettings
-from runtime.flightlog import read_flight
+from quadnet.contract.messages_pb2 import PositionEstimate
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.labels import DISPLACEMENT, DISPLACEMENT_FRAME, displacement_labels, truth_deltas
+from quadnet.runtime.core.manifest import DISPLACEMENT_COLUMNS, read_manifest
+from quadnet.runtime.core.timebase import truth_times_s
+from quadnet.runtime.core.windows import DEFAULT_WINDOW
+from quadnet.runtime.edge.codec import to_message
+from quadnet.runtime.edge.inference import load_models
+from quadnet.runtime.edge.navigation.displacement import vector_motion
+from quadnet.runtime.edge.navigation.distance import distance_motion
+from quadnet.runtime.edge.navigation.state import NavigationFilter
+from quadnet.runtime.edge.runner import run_log_detailed, settings_for_log, summarize
+from quadnet.runtime.edge.settings import DEFAULTS, NavigationSettings
+from quadnet.runtime.flightlog import read_flight
 
 VERTICAL_09 = FLIGHTS / "vertical" / "path_09.mcap"
 VERTICAL_21 = FLIGHTS / "vertical" / "path_21.mcap"  # IMU 1 only

@@ -1,4 +1,4 @@
-"""The displacement model's trainer commands through their entry point (``trainer.cli.main``), tiny
+"""The displacement model's trainer commands through their entry point (``quadnet.trainer.cli.main``), tiny
 configs on a few real flights: `train HV displacement`, `export` of its run (+ int8) into a manifest the
 runtime runs, `crossval --model displacement` (one fold, both paths and the GNSS protocols through the
 runtime), `reproduce --only displacement` (its section put into an existing report, the rest kept) and
@@ -15,12 +15,12 @@ from pathlib import Path
 
 import pytest
 
-from runtime.core.labels import DISPLACEMENT_FRAME
-from runtime.core.manifest import DISPLACEMENT_COLUMNS, read_manifest
-from runtime.edge.inference import load_models
-from runtime.edge.runner import run_log_detailed, summarize
-from trainer.cli import main
-from trainer.displacement_run import read_displacement_summary
+from quadnet.runtime.core.labels import DISPLACEMENT_FRAME
+from quadnet.runtime.core.manifest import DISPLACEMENT_COLUMNS, read_manifest
+from quadnet.runtime.edge.inference import load_models
+from quadnet.runtime.edge.runner import run_log_detailed, summarize
+from quadnet.trainer.cli import main
+from quadnet.trainer.displacement_run import read_displacement_summary
 
 ROOT = Path(__file__).resolve().parents[1]
 FLIGHTS = ROOT / "data" / "flights"

@@ -16,18 +16,18 @@ import torch
 from _contract_support import check_files_describe_themselves
 from onnx import numpy_helper
 
-from runtime.core.errors import QuadnetError
-from runtime.core.manifest import RTOL, ModelEntry, read_manifest, write_manifest
-from runtime.core.windows import WindowSpec
-from runtime.flightlog import read_flight
-from trainer.evaluate import evaluate_flight, onnx_session, predict_epochs
-from trainer.experiments import train_experiment
-from trainer.export import calibration_windows, export_run
-from trainer.model import QuadNet, get_config
-from trainer.recipe import recipe
-from trainer.runs import load_run, source_commit
-from trainer.splits import EXPERIMENTS, Split
-from trainer.streaming import HEAD_INPUT, LAST_INPUT, split, state_names, tail_plan
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.manifest import RTOL, ModelEntry, read_manifest, write_manifest
+from quadnet.runtime.core.windows import WindowSpec
+from quadnet.runtime.flightlog import read_flight
+from quadnet.trainer.evaluate import evaluate_flight, onnx_session, predict_epochs
+from quadnet.trainer.experiments import train_experiment
+from quadnet.trainer.export import calibration_windows, export_run
+from quadnet.trainer.model import QuadNet, get_config
+from quadnet.trainer.recipe import recipe
+from quadnet.trainer.runs import load_run, source_commit
+from quadnet.trainer.splits import EXPERIMENTS, Split
+from quadnet.trainer.streaming import HEAD_INPUT, LAST_INPUT, split, state_names, tail_plan
 
 ROOT = Path(__file__).resolve().parents[1]
 FLIGHTS = ROOT / "data" / "flights"

@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 from _runtime_support import HORIZONTAL_04, need_flight, need_models
 
-from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuSample
-from runtime.core.timebase import truth_sensor_time_us
-from runtime.core.topics import TRUTH_TOPIC, imu_id_from_topic
-from runtime.edge.inference import ModelSet, load_models
-from runtime.edge.navigation.navigator import Estimate
-from runtime.edge.runner import OfflinePipeline, settings_for_log
-from runtime.flightlog import iter_messages, read_flight_meta
+from quadnet.contract.messages_pb2 import GroundTruth, ImuSample
+from quadnet.runtime.core.timebase import truth_sensor_time_us
+from quadnet.runtime.core.topics import TRUTH_TOPIC, imu_id_from_topic
+from quadnet.runtime.edge.inference import ModelSet, load_models
+from quadnet.runtime.edge.navigation.navigator import Estimate
+from quadnet.runtime.edge.runner import OfflinePipeline, settings_for_log
+from quadnet.runtime.flightlog import iter_messages, read_flight_meta
 
 DRONE = "drone1"
 FAULT_S = 10.0
@@ -325,8 +325,8 @@ def test_bug11_an_aliased_imu_is_left_out_flagged(flight, models, clean) -> None
 
 
 def recording_taps(path):
-    from runtime.edge.recorder import Recorder
-    from runtime.edge.taps import Taps
+    from quadnet.runtime.edge.recorder import Recorder
+    from quadnet.runtime.edge.taps import Taps
 
     return Taps(Recorder(path, {"source": "test"}, {"mode": "rda"}), None, 1.0)
 
@@ -338,7 +338,7 @@ def test_c2_bug1_a_recording_takes_clocks_that_cross_zero(tmp_path) -> None:
     own fields as they came, its publish time clamped at 0."""
     from mcap.reader import make_reader
 
-    from runtime.flightlog import iter_messages as read
+    from quadnet.runtime.flightlog import iter_messages as read
 
     out = tmp_path / "zero.mcap"
     taps = recording_taps(out)
@@ -362,14 +362,14 @@ def test_c2_bug1_a_flight_with_a_negative_truth_offset_is_recorded_whole(tmp_pat
     --quiet` (IMU-to-truth offset -0.2 s: the first fixes before the IMUs' clock zero) died after 4
     messages; now the whole flight is recorded and summarised, as without --record. With --gnss-window all
     every fix of the log is replayed (a dataset log's default is its first 5 s), so every one is recorded."""
-    import runtime.cli
-    from runtime.flightlog import message_counts
+    import quadnet.runtime.cli
+    from quadnet.runtime.flightlog import message_counts
 
     log = need_flight(HORIZONTAL_04.parents[0] / "path_16.mcap")
     assert float(read_flight_meta(log)["imu_to_truth_offset_s"]) < 0
     out = tmp_path / "x.mcap"
     args = ["--models", str(need_models()), "--replay", str(log), "--record", str(out), "--max", "--quiet"]
-    assert runtime.cli.main([*args, "--gnss-window", "all"]) == 0
+    assert quadnet.runtime.cli.main([*args, "--gnss-window", "all"]) == 0
     counts = message_counts(out)
     source = message_counts(log)
     assert counts["truth"] == source["truth"] and counts["position"] == 32
@@ -441,8 +441,8 @@ def test_c2_bug3_fixes_before_the_first_imu_sample_are_bounded(models) -> None:
 @pytest.fixture
 def sessions():
     """Two real Zenoh sessions on 127.0.0.1: the runtime's, and a monitor's connected to it."""
-    from runtime.edge.settings import ZenohSettings
-    from runtime.edge.transport import free_port, open_session, plan_session
+    from quadnet.runtime.edge.settings import ZenohSettings
+    from quadnet.runtime.edge.transport import free_port, open_session, plan_session
 
     port = free_port()
     with open_session(plan_session(ZenohSettings(listen=(f"tcp/127.0.0.1:{port}",)))) as rt:
@@ -452,7 +452,7 @@ def sessions():
 
 
 def fleet_of(session, models, **kwargs):
-    from runtime.edge.fleet import ANY_DRONE, Fleet
+    from quadnet.runtime.edge.fleet import ANY_DRONE, Fleet
 
     settings = settings_for_log(read_flight_meta(HORIZONTAL_04), drone_id=DRONE, mode="rda")
     return Fleet(session, models, settings, ANY_DRONE, **kwargs)
@@ -461,7 +461,7 @@ def fleet_of(session, models, **kwargs):
 def feed_drone(fleet, drone: str, flight: list[Message], until_s: float) -> int:
     """Flight 4's messages up to ``until_s`` on ``drone``'s keys, routed as the worker routes them; returns
     how many were refused (no slot)."""
-    from runtime.edge.fleet import Kind
+    from quadnet.runtime.edge.fleet import Kind
 
     refused = 0
     for m in flight:
@@ -485,9 +485,9 @@ def test_c2_bug4_a_drone_is_never_evicted_with_an_epoch_under_way(sessions, flig
     Now a drone with an epoch under way is evicted at a later tick, and its estimate is published."""
     import time
 
-    from runtime.edge.settings import ServiceSettings
-    from runtime.edge.transport import Inbound
-    from runtime.edge.worker import Worker
+    from quadnet.runtime.edge.settings import ServiceSettings
+    from quadnet.runtime.edge.transport import Inbound
+    from quadnet.runtime.edge.worker import Worker
 
     rt, _ = sessions
     fleet = fleet_of(rt, models, drone_idle_s=0.001)
@@ -512,7 +512,7 @@ def test_c2_squatters_cannot_lock_a_real_drone_out(sessions, flight, models) -> 
     DroneStatus, rate-limited), and once it estimates keeps its slot against any squatter."""
     import time
 
-    from proto.quadnet.v1.messages_pb2 import DroneStatus
+    from quadnet.contract.messages_pb2 import DroneStatus
 
     rt, monitor = sessions
     told: list[DroneStatus] = []
@@ -569,12 +569,12 @@ def test_c2_an_imu_whose_clock_drifts_is_flagged(flight, models, clean, ppm: flo
 
 
 def test_c2_repeated_diagnostics_are_rate_limited() -> None:
-    """The one helper for repeated lines (runtime.core.ratelimit): a burst, then a steady rate per key, and
-    the next line let through says how many were left out; as a logging filter too."""
+    """The one helper for repeated lines (quadnet.runtime.core.ratelimit): a burst, then a steady rate per
+    key, and the next line let through says how many were left out; as a logging filter too."""
     import io
     import logging
 
-    from runtime.core.ratelimit import RateLimit, route_logger
+    from quadnet.runtime.core.ratelimit import RateLimit, route_logger
 
     now = [0.0]
     limit = RateLimit(per_s=1.0, burst=3, clock=lambda: now[0])

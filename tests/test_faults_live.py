@@ -13,15 +13,15 @@ from pathlib import Path
 import zenoh
 from _runtime_support import HORIZONTAL_04, Proc, counters_of, diagnostics, need_flight, need_models
 
-from proto.quadnet.v1.messages_pb2 import DroneStatus, GroundTruth, ImuSample, PositionEstimate, Vector3
-from runtime.core.topics import key
-from runtime.edge.settings import ZenohSettings
-from runtime.edge.transport import free_port, open_session, plan_session
-from runtime.flightlog import FlightLogWriter, iter_messages, message_counts, read_flight_meta
+from quadnet.contract.messages_pb2 import DroneStatus, GroundTruth, ImuSample, PositionEstimate, Vector3
+from quadnet.runtime.core.topics import key
+from quadnet.runtime.edge.settings import ZenohSettings
+from quadnet.runtime.edge.transport import free_port, open_session, plan_session
+from quadnet.runtime.flightlog import FlightLogWriter, iter_messages, message_counts, read_flight_meta
 
 DRONE = "drone1"
 # What the runtime may hold whatever arrives at the default limits (README "Failure behaviour"); measured
-# with `python -m runtime.bench.memory`: 200 MB at peak.
+# with `python -m quadnet.runtime.bench.memory`: 200 MB at peak.
 RSS_BOUND_MB = 300
 
 
@@ -130,12 +130,13 @@ def test_floods_of_oversized_payloads_and_foreign_drone_ids_keep_memory_bounded(
 
 
 def test_c2_bug3_a_flood_of_valid_fixes_before_any_imu_sample_keeps_memory_bounded(tmp_path: Path) -> None:
-    """Campaign 2, bug 3, through the memory benchmark's entry point (`python -m runtime.bench.memory`):
-    valid truth fixes on a drone that has sent no IMU sample were all kept (1.8 M in 20 s: 130 -> 657 MB;
-    600 MB measured here before). Now 256 are held, the rest counted, and the peak stays bounded."""
+    """Campaign 2, bug 3, through the memory benchmark's entry point (`python -m
+    quadnet.runtime.bench.memory`): valid truth fixes on a drone that has sent no IMU sample were all kept
+    (1.8 M in 20 s: 130 -> 657 MB; 600 MB measured here before). Now 256 are held, the rest counted, and the
+    peak stays bounded."""
     import json
 
-    from runtime.bench import memory
+    from quadnet.runtime.bench import memory
 
     out = tmp_path / "memory.json"
     assert memory.main(["--models", str(need_models()), "--quick", "--only", "truth", "--out", str(out)]) == 0

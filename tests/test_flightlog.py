@@ -1,4 +1,4 @@
-"""runtime.flightlog: the MCAP writer and reader, on messages made from real recorded rows."""
+"""quadnet.runtime.flightlog: the MCAP writer and reader, on messages made from real recorded rows."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuSample, Quaternion, Vector3
-from runtime.core.errors import QuadnetError
-from runtime.flightlog import (
+from quadnet.contract.messages_pb2 import GroundTruth, ImuSample, Quaternion, Vector3
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.flightlog import (
     FlightLogWriter,
     decode_metadata,
     encode_metadata,

@@ -18,11 +18,11 @@ from _runtime_support import HORIZONTAL_04, need_flight, need_models
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, IndexType, Writer
 
-import runtime.cli
-from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuSample, PositionEstimate
-from runtime.core.frames import GeodeticOrigin, enu_quaternion_to_heading, ned_to_enu
-from runtime.edge.replay import replay_topics
-from runtime.flightlog import read_flight, read_flight_meta, topic_summary
+import quadnet.runtime.cli
+from quadnet.contract.messages_pb2 import GroundTruth, ImuSample, PositionEstimate
+from quadnet.runtime.core.frames import GeodeticOrigin, enu_quaternion_to_heading, ned_to_enu
+from quadnet.runtime.edge.replay import replay_topics
+from quadnet.runtime.flightlog import read_flight, read_flight_meta, topic_summary
 
 ROOT = Path(__file__).resolve().parents[1]
 JS = ROOT / "tests" / "js"
@@ -64,7 +64,9 @@ def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("foxglove") / "run.mcap"
     args = ["--models", str(need_models()), "--mode", "rda", "--replay", str(need_flight(HORIZONTAL_04))]
     args += ["--gnss-window", "all"]
-    assert runtime.cli.main([*args, "--max", "--quiet", "--record", str(out), "--origin", ORIGIN]) == 0
+    assert (
+        quadnet.runtime.cli.main([*args, "--max", "--quiet", "--record", str(out), "--origin", ORIGIN]) == 0
+    )
     return out
 
 
@@ -158,8 +160,8 @@ def test_a_recording_shows_the_estimates_uncertainty_and_logs_its_status(recordi
     assert logs and all(log.name == "quadnet-runtime" and log.message for log in logs)
     assert logs[0].message.startswith("epoch ") and {log.level for log in logs} <= {Log.INFO, Log.WARNING}
     # A status without an estimate, and drops as they grow, are warnings (what a run under attack shows).
-    from proto.quadnet.v1.messages_pb2 import DroneStatus
-    from runtime.flightlog.foxglove import LOG_TOPIC, FoxgloveTopics
+    from quadnet.contract.messages_pb2 import DroneStatus
+    from quadnet.runtime.flightlog.foxglove import LOG_TOPIC, FoxgloveTopics
 
     topics = FoxgloveTopics()
     status = DroneStatus(epoch=7, status="no estimate: no input for 1.0 s", dropped={"malformed": 3})
@@ -194,7 +196,7 @@ def test_a_recording_stores_each_messages_own_time_as_publish_time(recording: Pa
 
 def test_the_own_clock_unwraps_the_sensor_clock() -> None:
     """Publish times stay monotonic across the uint32 microsecond wrap (every 71.6 min)."""
-    from runtime.edge.taps import OwnClock
+    from quadnet.runtime.edge.taps import OwnClock
 
     clock = OwnClock(window_s=1.0)
     raw = [(1 << 32) - 20_000, (1 << 32) - 10_000, 0, 10_000]
@@ -213,7 +215,7 @@ def test_a_replayed_straight_flight_is_placed_on_the_map_from_its_metadata(tmp_p
     flight = need_flight(ROOT / "data" / "flights" / "straight" / "path_01.mcap")
     out = tmp_path / "straight.mcap"
     args = ["--models", str(need_models()), "--mode", "rda", "--replay", str(flight), "--max", "--quiet"]
-    assert runtime.cli.main([*args, "--record", str(out)]) == 0
+    assert quadnet.runtime.cli.main([*args, "--record", str(out)]) == 0
     counts = {t: n for t, (_, n) in topic_summary(out).items()}
     assert counts["foxglove/estimate_location"] == counts["position"] > 10
     assert read_flight_meta(out)["geodetic_origin"] == read_flight_meta(flight)["geodetic_origin"]
@@ -351,11 +353,12 @@ def test_the_runtime_imports_no_foxglove_package_unless_asked() -> None:
     foxglove/... topics), load neither foxglove-sdk nor foxglove-schemas-protobuf."""
     code = (
         "import sys, io, contextlib\n"
-        "import runtime.cli\n"
-        "from runtime.flightlog import read_flight, iter_messages\n"
+        "import quadnet.runtime.cli\n"
+        "from quadnet.runtime.flightlog import read_flight, iter_messages\n"
         f"read_flight({str(HORIZONTAL_04)!r}); list(iter_messages({str(HORIZONTAL_04)!r}))\n"
         "with contextlib.redirect_stdout(io.StringIO()):\n"
-        f"    rc = runtime.cli.main(['--models', {str(need_models())!r}, '--mode', 'rda', '--replay', "
+        f"    rc = quadnet.runtime.cli.main(['--models', {str(need_models())!r}, '--mode', 'rda', "
+        "'--replay', "
         f"{str(ROOT / 'data/flights/straight/path_01.mcap')!r}, '--max', '--quiet'])\n"
         "fox = ('foxglove', 'foxglove_schemas_protobuf')\n"
         "print(rc, sorted(m for m in sys.modules if m.split('.')[0] in fox))\n"

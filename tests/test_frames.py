@@ -1,4 +1,4 @@
-"""runtime.core.frames: NED <-> ENU, compass heading -> ENU quaternion, NED <-> latitude/longitude."""
+"""quadnet.runtime.core.frames: NED <-> ENU, compass heading -> ENU quaternion, NED <-> latitude/longitude."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from runtime.core.errors import QuadnetError
-from runtime.core.frames import (
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.frames import (
     NED_IN_ENU_QUATERNION,
     GeodeticOrigin,
     enu_quaternion_to_heading,
@@ -19,7 +19,7 @@ from runtime.core.frames import (
     heading_to_enu_quaternion,
     ned_to_enu,
 )
-from runtime.flightlog import read_flight, read_flight_meta
+from quadnet.runtime.flightlog import read_flight, read_flight_meta
 
 ROOT = Path(__file__).resolve().parents[1]
 finite = st.floats(min_value=-1e4, max_value=1e4, allow_nan=False)

@@ -15,15 +15,15 @@ from _runtime_support import need_models
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuSample, Quaternion, Vector3
-from runtime.edge.codec import to_message
-from runtime.edge.diagnostics import DROP_REASONS
-from runtime.edge.inference import ModelSet, load_models
-from runtime.edge.recorder import Recorder
-from runtime.edge.runner import OfflinePipeline
-from runtime.edge.settings import DEFAULTS
-from runtime.edge.taps import Taps
-from runtime.flightlog import message_counts
+from quadnet.contract.messages_pb2 import GroundTruth, ImuSample, Quaternion, Vector3
+from quadnet.runtime.edge.codec import to_message
+from quadnet.runtime.edge.diagnostics import DROP_REASONS
+from quadnet.runtime.edge.inference import ModelSet, load_models
+from quadnet.runtime.edge.recorder import Recorder
+from quadnet.runtime.edge.runner import OfflinePipeline
+from quadnet.runtime.edge.settings import DEFAULTS
+from quadnet.runtime.edge.taps import Taps
+from quadnet.runtime.flightlog import message_counts
 
 DRONE = "drone1"
 

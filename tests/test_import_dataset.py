@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.core.errors import QuadnetError
-from runtime.core.flight import FlightLog
-from runtime.flightlog import message_counts, read_flight, read_flight_meta
-from runtime.flightlog.foxglove import is_foxglove_topic
-from trainer.cli import main
-from trainer.importer import find_flights, import_dataset, import_flight, path_number
-from trainer.offsets import estimate_offset, imu_attitude
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.flight import FlightLog
+from quadnet.runtime.flightlog import message_counts, read_flight, read_flight_meta
+from quadnet.runtime.flightlog.foxglove import is_foxglove_topic
+from quadnet.trainer.cli import main
+from quadnet.trainer.importer import find_flights, import_dataset, import_flight, path_number
+from quadnet.trainer.offsets import estimate_offset, imu_attitude
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMITTED = ROOT / "data" / "flights"
@@ -180,7 +180,9 @@ def test_single_imu_flight(fixture_logs: Path) -> None:
     assert list(log.imus) == [1] and log.meta["imu_count"] == 1 and log.meta["imu_ids"] == [1]
     counts = message_counts(log.path)
     assert {t: n for t, n in counts.items() if not is_foxglove_topic(t)} == {"imu/1": 700, "truth": 59}
-    assert counts["foxglove/truth_pose"] == 59  # one Foxglove pose per fix (runtime.flightlog.foxglove)
+    assert (
+        counts["foxglove/truth_pose"] == 59
+    )  # one Foxglove pose per fix (quadnet.runtime.flightlog.foxglove)
 
 
 def test_patched_duplicates(fixture_dataset: Path, fixture_logs: Path) -> None:
@@ -251,7 +253,7 @@ def test_import_is_deterministic(fixture_dataset: Path, fixture_logs: Path, tmp_
 
 
 def test_log_times_never_decrease_across_topics(fixture_logs: Path) -> None:
-    from runtime.flightlog import iter_messages
+    from quadnet.runtime.flightlog import iter_messages
 
     previous, topics_at_10_7s = -1, []
     for m in iter_messages(fixture_logs / "horizontal" / "path_04.mcap"):

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.core.errors import QuadnetError
-from runtime.flightlog import message_counts, read_flight, read_flight_meta
-from trainer.cli import main
-from trainer.xsens import import_xsens
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.flightlog import message_counts, read_flight, read_flight_meta
+from quadnet.trainer.cli import main
+from quadnet.trainer.xsens import import_xsens
 
 ROOT = Path(__file__).resolve().parents[1]
 SESSION_2 = (  # argument order = IMU ids 1..4

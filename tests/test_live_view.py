@@ -16,9 +16,9 @@ from pathlib import Path
 import pytest
 from _runtime_support import HORIZONTAL_04, Proc, need_flight, need_models
 
-from runtime.core.frames import ned_to_enu
-from runtime.edge.zenoh_config import free_port
-from runtime.flightlog import iter_messages
+from quadnet.runtime.core.frames import ned_to_enu
+from quadnet.runtime.edge.zenoh_config import free_port
+from quadnet.runtime.flightlog import iter_messages
 
 websockets = pytest.importorskip("websockets", reason="the dev extra's websockets client")
 pytest.importorskip("foxglove", reason="foxglove-sdk, the view extra")
@@ -181,9 +181,9 @@ def test_a_busy_port_is_one_clear_error_line() -> None:
 def test_a_slow_view_never_holds_the_worker_up() -> None:
     """The worker's ``offer`` only queues: with the sender asleep, what does not fit is dropped and
     counted at once; what was queued is sent at close."""
-    from proto.quadnet.v1.messages_pb2 import PositionEstimate
-    from runtime.edge.live_view import LiveView
-    from runtime.edge.settings import ViewSettings
+    from quadnet.contract.messages_pb2 import PositionEstimate
+    from quadnet.runtime.edge.live_view import LiveView
+    from quadnet.runtime.edge.settings import ViewSettings
 
     view = LiveView(ViewSettings(port=0, queue_capacity_messages=10, send_period_s=1.0))
     try:

@@ -1,5 +1,6 @@
-"""The services' log (runtime.edge.logs): levels and UTC timestamps on stderr, --log-level, --log-format json
-(one object per line), repeated lines rate-limited; the console's per-epoch lines and summary unchanged."""
+"""The services' log (quadnet.runtime.edge.logs): levels and UTC timestamps on stderr, --log-level,
+--log-format json (one object per line), repeated lines rate-limited; the console's per-epoch lines and
+summary unchanged."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import sys
 import pytest
 from _runtime_support import HORIZONTAL_04, ROOT, need_flight, need_models
 
-from runtime.edge import logs
+from quadnet.runtime.edge import logs
 
 TEXT_LINE = re.compile(r"^\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z (DEBUG|INFO|WARNING|ERROR) [\w.]+: \S")
 EPOCH_LINE = re.compile(r"^epoch +\d+  (N +-?\d+\.\d\d  E +-?\d+\.\d\d  D +-?\d+\.\d\d m  dist|\w)")
@@ -22,7 +23,16 @@ EPOCH_LINE = re.compile(r"^epoch +\d+  (N +-?\d+\.\d\d  E +-?\d+\.\d\d  D +-?\d+
 def _replay(*options: str) -> subprocess.CompletedProcess[str]:
     need_models()
     need_flight()
-    argv = [sys.executable, "-m", "runtime.cli", "--mode", "rda", "--replay", str(HORIZONTAL_04), "--max"]
+    argv = [
+        sys.executable,
+        "-m",
+        "quadnet.runtime.cli",
+        "--mode",
+        "rda",
+        "--replay",
+        str(HORIZONTAL_04),
+        "--max",
+    ]
     return subprocess.run([*argv, *options], cwd=ROOT, capture_output=True, text=True, timeout=180)
 
 
@@ -50,7 +60,15 @@ def test_json_log_is_one_object_per_line_and_the_level_filters() -> None:
     quiet = _replay("--quiet", "--log-level", "warning")
     assert quiet.returncode == 0 and " INFO " not in quiet.stderr, quiet.stderr
     bad = subprocess.run(
-        [sys.executable, "-m", "runtime.cli", "--log-format", "json", "--replay", "/nonexistent.mcap"],
+        [
+            sys.executable,
+            "-m",
+            "quadnet.runtime.cli",
+            "--log-format",
+            "json",
+            "--replay",
+            "/nonexistent.mcap",
+        ],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -63,7 +81,10 @@ def test_json_log_is_one_object_per_line_and_the_level_filters() -> None:
 @pytest.mark.parametrize("command", ["replay", "router", "bridge", "mavlink"])
 def test_every_service_command_takes_the_log_options(command: str) -> None:
     result = subprocess.run(
-        [sys.executable, "-m", "runtime.cli", command, "--help"], cwd=ROOT, capture_output=True, text=True
+        [sys.executable, "-m", "quadnet.runtime.cli", command, "--help"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
     )
     assert result.returncode == 0 and "--log-level" in result.stdout and "--log-format" in result.stdout
 
@@ -84,8 +105,10 @@ def test_the_same_line_over_and_over_is_rate_limited_and_counted() -> None:
         limiter = next(f for f in handler.filters if isinstance(f, logs.RepeatKey)).limit
         limiter.clock = lambda: 1e12  # as if much later
         log.warning("viewer %s sent garbage", "10.0.0.1")
-        assert out.getvalue().splitlines()[-1].endswith(
-            f"sent garbage ({200 - logs.REPEATS['burst']} more like it not shown)"
+        assert (
+            out.getvalue()
+            .splitlines()[-1]
+            .endswith(f"sent garbage ({200 - logs.REPEATS['burst']} more like it not shown)")
         )
     finally:
         logging.getLogger().removeHandler(handler)

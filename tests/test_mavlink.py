@@ -18,16 +18,16 @@ from hypothesis import strategies as st
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from proto.quadnet.v1.messages_pb2 import PositionEstimate, Vector3
-from runtime.core.errors import QuadnetError
-from runtime.core.frames import GeodeticOrigin
-from runtime.mavlink.emulation import ORIGIN, flight_fixes
-from runtime.mavlink.fixes import PRIMARY, SECONDARY, FixBoundary
-from runtime.mavlink.geodesy import geodetic_of, ned_of
-from runtime.mavlink.link import Link
-from runtime.mavlink.odometry import EstimateBoundary, pose_covariance, quality_of, urt_index
-from runtime.mavlink.settings import DEFAULTS, EstimateLimits, FixLimits, MavlinkSettings
-from runtime.mavlink.transport import parse_connection
+from quadnet.contract.messages_pb2 import PositionEstimate, Vector3
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.frames import GeodeticOrigin
+from quadnet.runtime.mavlink.emulation import ORIGIN, flight_fixes
+from quadnet.runtime.mavlink.fixes import PRIMARY, SECONDARY, FixBoundary
+from quadnet.runtime.mavlink.geodesy import geodetic_of, ned_of
+from quadnet.runtime.mavlink.link import Link
+from quadnet.runtime.mavlink.odometry import EstimateBoundary, pose_covariance, quality_of, urt_index
+from quadnet.runtime.mavlink.settings import DEFAULTS, EstimateLimits, FixLimits, MavlinkSettings
+from quadnet.runtime.mavlink.transport import parse_connection
 
 ENC = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
 DRONE = "drone1"
@@ -337,7 +337,10 @@ def test_the_link_locks_onto_the_first_flight_controller_and_counts_the_rest() -
 
 def test_help_through_the_entry_point_says_the_connection_strings() -> None:
     result = subprocess.run(
-        [sys.executable, "-m", "runtime.cli", "mavlink", "--help"], cwd=ROOT, capture_output=True, text=True
+        [sys.executable, "-m", "quadnet.runtime.cli", "mavlink", "--help"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
     )
     assert result.returncode == 0, result.stderr
     for needle in ("udpin:0.0.0.0:14540", "tcp:HOST:PORT", "/dev/ttyACM0,921600", "--output", "--system-id"):
@@ -347,7 +350,7 @@ def test_help_through_the_entry_point_says_the_connection_strings() -> None:
 
 def test_without_the_extra_it_says_which_one_in_one_line() -> None:
     code = (
-        "import sys\nsys.modules['pymavlink'] = None\nfrom runtime.cli import main\n"
+        "import sys\nsys.modules['pymavlink'] = None\nfrom quadnet.runtime.cli import main\n"
         "sys.exit(main(['mavlink', 'udpin:127.0.0.1:14540']))\n"
     )
     result = subprocess.run(

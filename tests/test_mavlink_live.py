@@ -6,7 +6,7 @@ ArduPilot's source switching, a serial port, and the command's errors.
 
 The tests marked ``needs_filter`` check what the GNSS-aided navigation filter (issue 18) does with the fixes
 (covariance through the outage, the re-anchor's reset_counter, the jumping fix gated); they run once the
-runtime has it (``runtime.edge.navigation``), and are skipped before."""
+runtime has it (``quadnet.runtime.edge.navigation``), and are skipped before."""
 
 from __future__ import annotations
 
@@ -27,20 +27,20 @@ import pytest
 import zenoh
 from _runtime_support import HORIZONTAL_04, Proc, need_flight, need_models
 
-from proto.quadnet.v1.messages_pb2 import MavlinkStatus, PositionEstimate, Vector3
-from runtime.core.topics import key
-from runtime.edge.settings import ZenohSettings
-from runtime.edge.transport import free_port, open_session, plan_session
-from runtime.mavlink.emulation import EmulatedAutopilot, FixScript, flight_fixes, mavlink
-from runtime.mavlink.roundtrip import LoopRun, figure_lines, free_udp_port, latencies, run_loop
-from runtime.mavlink.roundtrip import main as roundtrip_main
+from quadnet.contract.messages_pb2 import MavlinkStatus, PositionEstimate, Vector3
+from quadnet.runtime.core.topics import key
+from quadnet.runtime.edge.settings import ZenohSettings
+from quadnet.runtime.edge.transport import free_port, open_session, plan_session
+from quadnet.runtime.mavlink.emulation import EmulatedAutopilot, FixScript, flight_fixes, mavlink
+from quadnet.runtime.mavlink.roundtrip import LoopRun, figure_lines, free_udp_port, latencies, run_loop
+from quadnet.runtime.mavlink.roundtrip import main as roundtrip_main
 
 DRONE = "drone1"
 SPEED = 4.0
-HAS_FILTER = importlib.util.find_spec("runtime.edge.navigation") is not None
+HAS_FILTER = importlib.util.find_spec("quadnet.runtime.edge.navigation") is not None
 needs_filter = pytest.mark.skipif(
     not HAS_FILTER,
-    reason="needs the GNSS-aided navigation filter (issue 18: runtime.edge.navigation), not in this "
+    reason="needs the GNSS-aided navigation filter (issue 18: quadnet.runtime.edge.navigation), not in this "
     "runtime yet",
 )
 

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from runtime.core.errors import QuadnetError
-from runtime.core.windows import epoch_windows, to_model_input
-from runtime.flightlog import read_flight
-from trainer.model import EDGE, PAPER, build_model, count_parameters, get_config
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.windows import epoch_windows, to_model_input
+from quadnet.runtime.flightlog import read_flight
+from quadnet.trainer.model import EDGE, PAPER, build_model, count_parameters, get_config
 
 FLIGHTS = Path(__file__).resolve().parents[1] / "data" / "flights"
 

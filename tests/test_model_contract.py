@@ -16,10 +16,10 @@ import pytest
 from _contract_support import check_files_describe_themselves
 from _runtime_support import ROOT, manifest, need_flight, need_models
 
-from runtime.core.contract import PREFIX
-from runtime.core.errors import QuadnetError
-from runtime.core.manifest import read_manifest
-from runtime.edge.inference import MAX_IR, ORT_MAX_IR, ORT_MINIMUM, load_models
+from quadnet.runtime.core.contract import PREFIX
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.manifest import read_manifest
+from quadnet.runtime.edge.inference import MAX_IR, ORT_MAX_IR, ORT_MINIMUM, load_models
 
 onnx = pytest.importorskip("onnx")
 
@@ -130,7 +130,7 @@ def unstamped(model, name: str) -> None:
 def test_trainer_stamp_writes_the_shipped_files_from_unstamped_copies(models_copy: Path) -> None:
     """`trainer stamp` on copies without their contract (and with the old IR and prefix shapes) writes the
     shipped files byte for byte and the shipped manifest, its outputs checked on real windows."""
-    from trainer.cli import main
+    from quadnet.trainer.cli import main
 
     flights = ROOT / "data" / "flights"
     need_flight(flights / "horizontal" / "path_04.mcap")

@@ -1,4 +1,5 @@
-"""runtime.edge.navigation: the filter on a synthetic flight whose model is off by a known angle and scale.
+"""quadnet.runtime.edge.navigation: the filter on a synthetic flight whose model is off by a known angle and
+scale.
 
 The truth flies a curve at 4 m/s; the "model" gives each epoch's true displacement turned by -40 deg and
 under-predicted by 0.8 (the per-flight gain the filter must learn: 40 deg, scale 1.25), plus noise of its
@@ -16,15 +17,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from proto.quadnet.v1.messages_pb2 import GroundTruth
-from runtime.core.errors import QuadnetError
-from runtime.core.windows import WindowSpec
-from runtime.edge.codec import Decoder
-from runtime.edge.navigation.motion import rotated
-from runtime.edge.navigation.navigator import Navigator
-from runtime.edge.navigation.state import DEAD_RECKONING, GNSS, INITIALIZING, NavigationFilter
-from runtime.edge.settings import DEFAULTS, NavigationSettings
-from runtime.edge.tracker import Tracker
+from quadnet.contract.messages_pb2 import GroundTruth
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.windows import WindowSpec
+from quadnet.runtime.edge.codec import Decoder
+from quadnet.runtime.edge.navigation.motion import rotated
+from quadnet.runtime.edge.navigation.navigator import Navigator
+from quadnet.runtime.edge.navigation.state import DEAD_RECKONING, GNSS, INITIALIZING, NavigationFilter
+from quadnet.runtime.edge.settings import DEFAULTS, NavigationSettings
+from quadnet.runtime.edge.tracker import Tracker
 
 ANGLE_DEG, SCALE = 40.0, 0.8
 NOISE_M = 0.2  # the model's per-axis epoch noise (its variance is what it says)

@@ -16,10 +16,10 @@ import pytest
 from _runtime_support import HORIZONTAL_04, POSITION_TOL_M, ROOT, Proc, need_flight, need_models
 from test_runtime_zenoh import endpoint, positions_listener, runtime_args
 
-from runtime.core.protocols import PROTOCOLS, GnssPlan, protocol_plan
-from runtime.core.scoring import MIN_OUTAGE_S
-from runtime.edge.runner import capture_log, navigate, run_log_detailed, summarize
-from runtime.edge.transport import free_port
+from quadnet.runtime.core.protocols import PROTOCOLS, GnssPlan, protocol_plan
+from quadnet.runtime.core.scoring import MIN_OUTAGE_S
+from quadnet.runtime.edge.runner import capture_log, navigate, run_log_detailed, summarize
+from quadnet.runtime.edge.transport import free_port
 
 OUTAGE = re.compile(
     r"^  outage  from ([\d.]+) s to ([\d.]+) s: ([\d.]+) m flown, error at its end ([\d.]+) m "
@@ -116,7 +116,7 @@ def test_the_evaluations_path_is_the_runtimes(name: str) -> None:
 def test_the_gnss_options_need_a_replay_and_sane_values() -> None:
     def runtime(*args: str) -> subprocess.CompletedProcess:
         return subprocess.run(
-            [sys.executable, "-m", "runtime.cli", "--models", str(need_models()), *args],
+            [sys.executable, "-m", "quadnet.runtime.cli", "--models", str(need_models()), *args],
             cwd=ROOT,
             capture_output=True,
             text=True,

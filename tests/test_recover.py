@@ -12,10 +12,10 @@ from pathlib import Path
 import pytest
 from _runtime_support import HORIZONTAL_04, Proc, need_flight, need_models
 
-from runtime.core.errors import QuadnetError
-from runtime.flightlog import RECORDING_FLUSH_EVERY_NS as FLUSH_EVERY_NS
-from runtime.flightlog import iter_messages, read_flight, read_flight_meta, topic_summary
-from runtime.flightlog.recover import salvage
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.flightlog import RECORDING_FLUSH_EVERY_NS as FLUSH_EVERY_NS
+from quadnet.runtime.flightlog import iter_messages, read_flight, read_flight_meta, topic_summary
+from quadnet.runtime.flightlog.recover import salvage
 
 EPOCH_LINE = re.compile(r"^epoch\s+(\d+)\s")
 
@@ -128,8 +128,8 @@ def crafted_partial(tmp_path: Path, tail: bytes) -> tuple[Path, int]:
     returns (its path, the samples in it)."""
     from mcap.data_stream import RecordBuilder  # noqa: F401  (the crafted records below)
 
-    from proto.quadnet.v1.messages_pb2 import ImuSample, Vector3
-    from runtime.flightlog import FlightLogWriter
+    from quadnet.contract.messages_pb2 import ImuSample, Vector3
+    from quadnet.runtime.flightlog import FlightLogWriter
 
     writer = FlightLogWriter(tmp_path / "src.mcap", flush_every_ns=1)
     for j in range(3):

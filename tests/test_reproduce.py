@@ -6,7 +6,7 @@ import json
 import re
 from pathlib import Path
 
-from trainer.cli import main
+from quadnet.trainer.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -30,22 +30,22 @@ from _runtime_support import (
     need_models,
 )
 
-from proto.quadnet.v1.messages_pb2 import ImuBatch, ImuSample, PositionEstimate
-from runtime.core.batches import samples_of
-from runtime.core.manifest import RTOL
-from runtime.core.timebase import unwrap_us
-from runtime.core.topics import imu_id_from_topic
-from runtime.core.windows import imu_window
-from runtime.edge.diagnostics import DROP_REASONS, STAGES
-from runtime.edge.inference import Inference, load_models
-from runtime.edge.lookahead import build_prefix, complete_window
-from runtime.edge.navigation.navigator import Navigator
-from runtime.edge.ringbuffer import ImuRing
-from runtime.edge.runner import OfflinePipeline, run_log_detailed, settings_for_log
-from runtime.edge.settings import ZenohSettings
-from runtime.edge.tracker import Tracker
-from runtime.edge.transport import encoding_of, free_port, open_session, plan_session
-from runtime.flightlog import message_counts, read_flight, read_flight_meta
+from quadnet.contract.messages_pb2 import ImuBatch, ImuSample, PositionEstimate
+from quadnet.runtime.core.batches import samples_of
+from quadnet.runtime.core.manifest import RTOL
+from quadnet.runtime.core.timebase import unwrap_us
+from quadnet.runtime.core.topics import imu_id_from_topic
+from quadnet.runtime.core.windows import imu_window
+from quadnet.runtime.edge.diagnostics import DROP_REASONS, STAGES
+from quadnet.runtime.edge.inference import Inference, load_models
+from quadnet.runtime.edge.lookahead import build_prefix, complete_window
+from quadnet.runtime.edge.navigation.navigator import Navigator
+from quadnet.runtime.edge.ringbuffer import ImuRing
+from quadnet.runtime.edge.runner import OfflinePipeline, run_log_detailed, settings_for_log
+from quadnet.runtime.edge.settings import ZenohSettings
+from quadnet.runtime.edge.tracker import Tracker
+from quadnet.runtime.edge.transport import encoding_of, free_port, open_session, plan_session
+from quadnet.runtime.flightlog import message_counts, read_flight, read_flight_meta
 
 
 def endpoint(port: int) -> str:
@@ -122,8 +122,8 @@ def test_epochs_of_many_drones_in_one_model_call_equal_one_call_per_epoch(mode: 
 
 
 def test_a_window_built_one_sample_ahead_is_the_whole_span_window() -> None:
-    """runtime.edge.lookahead: the prefix plus the samples since equals runtime.core.windows.imu_window bit
-    for bit, on every epoch of a real IMU."""
+    """quadnet.runtime.edge.lookahead: the prefix plus the samples since equals
+    quadnet.runtime.core.windows.imu_window bit for bit, on every epoch of a real IMU."""
     log = read_flight(need_flight(HORIZONTAL_04))
     spec = load_models(need_models(), "horizontal").spec
     imu = log.imus[2]
@@ -353,7 +353,7 @@ def test_bench_quick_writes_every_figure(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "runtime.cli",
+            "quadnet.runtime.cli",
             "bench",
             "--quick",
             "--models",
@@ -402,7 +402,7 @@ def test_bench_quick_writes_every_figure(tmp_path: Path) -> None:
         if versions["torch"]:
             assert finite_positive(t["torch_us"]) and finite_positive(t["torch_over_onnxruntime"])
             assert t["max_rel_diff"] <= RTOL  # the very same network in both
-            assert t["built_from"].startswith("trainer.model, config 'edge'")
+            assert t["built_from"].startswith("quadnet.trainer.model, config 'edge'")
         else:
             assert "skipped" in t
     for flight in ("horizontal/path_04", "vertical/path_09"):

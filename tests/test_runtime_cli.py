@@ -10,7 +10,7 @@ import pytest
 from _runtime_support import HORIZONTAL_04, ROOT, Proc, need_flight, need_models
 from _torch_free import run_without_torch
 
-from runtime.edge.runner import run_log_detailed, summarize
+from quadnet.runtime.edge.runner import run_log_detailed, summarize
 
 
 def test_import_runtime_and_help_never_import_torch() -> None:
@@ -18,13 +18,13 @@ def test_import_runtime_and_help_never_import_torch() -> None:
     edge libraries and `runtime --help`: not one of them pulls torch in."""
     code = (
         "import importlib, pkgutil, contextlib, io\n"
-        "import runtime\n"
-        "names = [m.name for m in pkgutil.walk_packages(runtime.__path__, 'runtime.')]\n"
-        "assert {'runtime.cli', 'runtime.core.windows', 'runtime.edge.service', 'runtime.bench.command'} "
-        "<= set(names), names\n"
+        "import quadnet.runtime\n"
+        "names = [m.name for m in pkgutil.walk_packages(quadnet.runtime.__path__, 'quadnet.runtime.')]\n"
+        "assert {'quadnet.runtime.cli', 'quadnet.runtime.core.windows', 'quadnet.runtime.edge.service',\n"
+        "        'quadnet.runtime.bench.command'} <= set(names), names\n"
         "for name in names: importlib.import_module(name)\n"
         "import onnxruntime, zenoh, imufusion\n"
-        "from runtime.cli import main\n"
+        "from quadnet.runtime.cli import main\n"
         "with contextlib.redirect_stdout(io.StringIO()) as out:\n"
         "    try:\n"
         "        main(['--help'])\n"
@@ -37,7 +37,7 @@ def test_import_runtime_and_help_never_import_torch() -> None:
 
 def test_help_lists_the_options_and_the_replay_subcommand() -> None:
     result = subprocess.run(
-        [sys.executable, "-m", "runtime.cli", "replay", "--help"],
+        [sys.executable, "-m", "quadnet.runtime.cli", "replay", "--help"],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -76,7 +76,7 @@ def test_a_bad_option_is_one_clear_line(tmp_path) -> None:
         [
             sys.executable,
             "-m",
-            "runtime.cli",
+            "quadnet.runtime.cli",
             "--models",
             str(need_models()),
             "--replay",

@@ -1,4 +1,5 @@
-"""runtime.core.heading: circular means across the +-180 wrap, per-sensor offsets, and the imufusion AHRS."""
+"""quadnet.runtime.core.heading: circular means across the +-180 wrap, per-sensor offsets, and the imufusion
+AHRS."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from runtime.core.heading import (
+from quadnet.runtime.core.heading import (
     AhrsHeading,
     SensorHeading,
     circular_mean_deg,

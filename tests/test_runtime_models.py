@@ -1,5 +1,6 @@
-"""runtime.edge.inference: the manifest and the ONNX files are validated before anything runs (on the scalar
-path's entries, ``model="distance"``; the displacement entry's own checks are in test_displacement.py)."""
+"""quadnet.runtime.edge.inference: the manifest and the ONNX files are validated before anything runs (on the
+scalar path's entries, ``model="distance"``; the displacement entry's own checks are in
+test_displacement.py)."""
 
 from __future__ import annotations
 
@@ -12,9 +13,9 @@ import numpy as np
 import pytest
 from _runtime_support import manifest, need_models
 
-from runtime.core.errors import QuadnetError
-from runtime.core.manifest import ModelEntry, read_manifest
-from runtime.edge.inference import load_models
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.manifest import ModelEntry, read_manifest
+from quadnet.runtime.edge.inference import load_models
 
 
 @pytest.fixture
@@ -142,7 +143,7 @@ def restamp_as(models_dir: Path, data: dict, item: dict) -> None:
     pytest.importorskip("onnx")
     import onnx
 
-    from trainer.contract import stamp_contract
+    from quadnet.trainer.contract import stamp_contract
 
     entry = ModelEntry.from_json(item, "test entry 0")
     for role in ("prefix", "close"):

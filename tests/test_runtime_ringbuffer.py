@@ -1,11 +1,12 @@
-"""runtime.edge.ringbuffer: preallocated per-IMU history, and spans that give the offline windows exactly."""
+"""quadnet.runtime.edge.ringbuffer: preallocated per-IMU history, and spans that give the offline windows
+exactly."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from runtime.core.windows import WindowSpec, imu_window
-from runtime.edge.ringbuffer import ImuRing
+from quadnet.runtime.core.windows import WindowSpec, imu_window
+from quadnet.runtime.edge.ringbuffer import ImuRing
 
 
 def fill(ring: ImuRing, n: int, start: int = 0, step_us: int = 8333) -> np.ndarray:

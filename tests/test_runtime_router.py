@@ -18,11 +18,11 @@ import pytest
 import zenoh
 from _runtime_support import HORIZONTAL_04, ROOT, Proc, counters_of, need_flight, need_models
 
-from proto.quadnet.v1.messages_pb2 import PositionEstimate
-from runtime.core.errors import QuadnetError
-from runtime.edge.service import select_drones
-from runtime.edge.settings import ZenohSettings
-from runtime.edge.transport import free_port, plan_session
+from quadnet.contract.messages_pb2 import PositionEstimate
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.edge.service import select_drones
+from quadnet.runtime.edge.settings import ZenohSettings
+from quadnet.runtime.edge.transport import free_port, plan_session
 
 CONFIGS = ROOT / "runtime" / "deploy" / "zenoh"
 EAST, WEST = ("east-1", "east-2"), ("west-1", "west-2")
@@ -186,8 +186,8 @@ def test_two_runtimes_share_four_drones_behind_a_router_across_its_restart() -> 
 
 SLOW_SUBSCRIBER = """
 import sys, time
-from runtime.edge.settings import ZenohSettings
-from runtime.edge.transport import open_session, plan_session
+from quadnet.runtime.edge.settings import ZenohSettings
+from quadnet.runtime.edge.transport import open_session, plan_session
 with open_session(plan_session(ZenohSettings(mode="client", connect=(sys.argv[1],)))) as s:
     got = []
     sub = s.declare_subscriber("quadnet/**", lambda smp: (got.append(1), time.sleep(0.05)))

@@ -1,5 +1,5 @@
-"""runtime.edge.runner: a flight log through the tracker offline equals the trainer's offline evaluation, and
-the summary's labels are the trainer's."""
+"""quadnet.runtime.edge.runner: a flight log through the tracker offline equals the trainer's offline
+evaluation, and the summary's labels are the trainer's."""
 
 from __future__ import annotations
 
@@ -7,16 +7,16 @@ import numpy as np
 import pytest
 from _runtime_support import FLIGHTS, HORIZONTAL_04, need_flight, need_models
 
-from runtime.core.topics import TRUTH_TOPIC, imu_id_from_topic
-from runtime.edge.inference import load_models
-from runtime.edge.runner import OfflinePipeline, run_log_detailed, settings_for_log, summarize
-from runtime.edge.tracker import LookAhead
-from runtime.flightlog import iter_messages, read_flight, read_flight_meta
+from quadnet.runtime.core.topics import TRUTH_TOPIC, imu_id_from_topic
+from quadnet.runtime.edge.inference import load_models
+from quadnet.runtime.edge.runner import OfflinePipeline, run_log_detailed, settings_for_log, summarize
+from quadnet.runtime.edge.tracker import LookAhead
+from quadnet.runtime.flightlog import iter_messages, read_flight, read_flight_meta
 
 
 @pytest.mark.parametrize("mode", ["rda", "ara"])
 def test_run_log_equals_the_trainers_offline_evaluation(mode: str) -> None:
-    evaluate = pytest.importorskip("trainer.evaluate")
+    evaluate = pytest.importorskip("quadnet.trainer.evaluate")
     log = need_flight(HORIZONTAL_04)
     models = load_models(need_models(), "horizontal", model="distance")  # the trainer's scalar evaluation
     estimates = run_log_detailed(log, models, mode).estimates
@@ -57,7 +57,7 @@ def test_vertical_flight_has_height_and_down() -> None:
 
 
 def test_summary_distance_rmse_uses_the_trainers_labels() -> None:
-    labels = pytest.importorskip("runtime.core.labels")
+    labels = pytest.importorskip("quadnet.runtime.core.labels")
     log = need_flight(HORIZONTAL_04)
     result = run_log_detailed(log, need_models(), "rda")
     summary = summarize(log, result)

@@ -1,5 +1,5 @@
-"""runtime.edge.tracker: epoch closing on the sensors' clocks, silent and returning sensors, drops by reason,
-clock wraps and 60 Hz input. The tracker never runs a model: here its closed epochs go through a plain
+"""quadnet.runtime.edge.tracker: epoch closing on the sensors' clocks, silent and returning sensors, drops by
+reason, clock wraps and 60 Hz input. The tracker never runs a model: here its closed epochs go through a plain
 linear function of the window (so that RDA and ARA must agree) and the navigator; the real ONNX models are
 exercised in test_runtime_runner and test_runtime_zenoh."""
 
@@ -11,12 +11,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from proto.quadnet.v1.messages_pb2 import ImuSample, Vector3
-from runtime.core.windows import WindowSpec, epoch_outputs
-from runtime.edge.codec import Decoder
-from runtime.edge.navigation.navigator import Estimate, Navigator
-from runtime.edge.settings import DEFAULTS, TrackerSettings
-from runtime.edge.tracker import ClosedEpoch, Tracker
+from quadnet.contract.messages_pb2 import ImuSample, Vector3
+from quadnet.runtime.core.windows import WindowSpec, epoch_outputs
+from quadnet.runtime.edge.codec import Decoder
+from quadnet.runtime.edge.navigation.navigator import Estimate, Navigator
+from quadnet.runtime.edge.settings import DEFAULTS, TrackerSettings
+from quadnet.runtime.edge.tracker import ClosedEpoch, Tracker
 
 SPEC = WindowSpec(sample_rate_hz=120.0, window_samples=120)
 
@@ -217,7 +217,7 @@ def test_flush_closes_what_the_stream_covered() -> None:
 
 
 def test_settings_are_validated() -> None:
-    from runtime.core.errors import QuadnetError
+    from quadnet.runtime.core.errors import QuadnetError
 
     with pytest.raises(QuadnetError, match="mode"):
         TrackerSettings(mode="avg")

@@ -28,15 +28,15 @@ from _runtime_support import (
     need_models,
 )
 
-from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuSample, PositionEstimate, Vector3
-from runtime.core.protocols import DATASET_GNSS_WINDOW_S
-from runtime.core.topics import imu_id_from_topic, key
-from runtime.edge.inference import load_models
-from runtime.edge.navigation.navigator import Estimate
-from runtime.edge.runner import run_log_detailed, settings_for_log
-from runtime.edge.settings import ZenohSettings
-from runtime.edge.transport import encoding_of, free_port, open_session, plan_session
-from runtime.flightlog import iter_messages, message_counts, read_flight, read_flight_meta
+from quadnet.contract.messages_pb2 import GroundTruth, ImuSample, PositionEstimate, Vector3
+from quadnet.runtime.core.protocols import DATASET_GNSS_WINDOW_S
+from quadnet.runtime.core.topics import imu_id_from_topic, key
+from quadnet.runtime.edge.inference import load_models
+from quadnet.runtime.edge.navigation.navigator import Estimate
+from quadnet.runtime.edge.runner import run_log_detailed, settings_for_log
+from quadnet.runtime.edge.settings import ZenohSettings
+from quadnet.runtime.edge.transport import encoding_of, free_port, open_session, plan_session
+from quadnet.runtime.flightlog import iter_messages, message_counts, read_flight, read_flight_meta
 
 DRONE = "drone1"
 

@@ -1,6 +1,6 @@
-"""trainer.torch_bench builds the torch side of `runtime bench` from trainer.model and the ONNX file's
-initializers by name: the weights come back bit for bit from a fresh export, and the shipped models give
-onnxruntime's outputs on real windows."""
+"""quadnet.trainer.torch_bench builds the torch side of `runtime bench` from quadnet.trainer.model and the
+ONNX file's initializers by name: the weights come back bit for bit from a fresh export, and the shipped
+models give onnxruntime's outputs on real windows."""
 
 from __future__ import annotations
 
@@ -11,15 +11,22 @@ import pytest
 import torch
 from _runtime_support import HORIZONTAL_04, need_flight, need_models
 
-from runtime.bench.inference_timing import flight_windows
-from runtime.bench.plan import TEST_FLIGHTS
-from runtime.core.errors import QuadnetError
-from runtime.core.manifest import RTOL, FileRef, ModelEntry, max_relative_error, read_manifest, sha256_hex
-from runtime.edge.inference import OnnxModel
-from runtime.flightlog import read_flight
-from trainer.export import export_onnx
-from trainer.model import QuadNet, QuadNetEnsemble, get_config
-from trainer.torch_bench import torch_model
+from quadnet.runtime.bench.inference_timing import flight_windows
+from quadnet.runtime.bench.plan import TEST_FLIGHTS
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.manifest import (
+    RTOL,
+    FileRef,
+    ModelEntry,
+    max_relative_error,
+    read_manifest,
+    sha256_hex,
+)
+from quadnet.runtime.edge.inference import OnnxModel
+from quadnet.runtime.flightlog import read_flight
+from quadnet.trainer.export import export_onnx
+from quadnet.trainer.model import QuadNet, QuadNetEnsemble, get_config
+from quadnet.trainer.torch_bench import torch_model
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,7 +1,7 @@
-"""The `trainer` subcommands through their entry point (``trainer.cli.main``), on real data, tiny configs:
-`import-dataset` (the cut dataset files), `train` and `export --int8` (a few real flights), `crossval`
-(one fold), and `trainer --help` (light: no torch). `import-xsens` and `reproduce --tiny` have theirs in
-test_import_xsens.py and test_reproduce.py."""
+"""The `trainer` subcommands through their entry point (``quadnet.trainer.cli.main``), on real data, tiny
+configs: `import-dataset` (the cut dataset files), `train` and `export --int8` (a few real flights),
+`crossval` (one fold), and `trainer --help` (light: no torch). `import-xsens` and `reproduce --tiny` have
+theirs in test_import_xsens.py and test_reproduce.py."""
 
 from __future__ import annotations
 
@@ -16,10 +16,10 @@ from pathlib import Path
 import pytest
 from _torch_free import run_without_torch
 
-from runtime.core.manifest import read_manifest
-from runtime.flightlog import read_flight, read_flight_meta
-from trainer.cli import build_parser, main
-from trainer.runs import load_run, read_summary
+from quadnet.runtime.core.manifest import read_manifest
+from quadnet.runtime.flightlog import read_flight, read_flight_meta
+from quadnet.trainer.cli import build_parser, main
+from quadnet.trainer.runs import load_run, read_summary
 
 ROOT = Path(__file__).resolve().parents[1]
 FLIGHTS = ROOT / "data" / "flights"
@@ -138,7 +138,9 @@ def test_crossval_one_fold_writes_its_report(
 
 def test_help_lists_every_subcommand_with_its_help_and_imports_no_torch() -> None:
     # build_parser imports every subcommand's module, as `trainer --help` does.
-    printed = run_without_torch("from trainer.cli import build_parser\nprint(build_parser().format_help())")
+    printed = run_without_torch(
+        "from quadnet.trainer.cli import build_parser\nprint(build_parser().format_help())"
+    )
     sub = next(a for a in build_parser()._actions if a.__class__.__name__ == "_SubParsersAction")
     helps = {c.dest: c.help for c in sub._choices_actions}
     for name, parser in sub.choices.items():

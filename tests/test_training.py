@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from runtime.core.errors import QuadnetError
-from runtime.core.timebase import imu_times_s
-from runtime.core.windows import channel_values, imu_window
-from runtime.flightlog import read_flight
-from trainer.recipe import TrainSettings
-from trainer.samples import SampleSettings, flight_paths, flight_windows, task_labels
-from trainer.splits import EXPERIMENTS, split_flights
-from trainer.training import subset_mask, train
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.timebase import imu_times_s
+from quadnet.runtime.core.windows import channel_values, imu_window
+from quadnet.runtime.flightlog import read_flight
+from quadnet.trainer.recipe import TrainSettings
+from quadnet.trainer.samples import SampleSettings, flight_paths, flight_windows, task_labels
+from quadnet.trainer.splits import EXPERIMENTS, split_flights
+from quadnet.trainer.training import subset_mask, train
 
 FLIGHTS = Path(__file__).resolve().parents[1] / "data" / "flights"
 TINY = TrainSettings(config="tiny", max_epochs=2, patience=2, batch_size=256)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from runtime.core import shipped
+from quadnet.runtime.core import shipped
 
 ROOT = Path(__file__).resolve().parents[1]
 # The import names already taken on PyPI (proto: proto-plus; runtime; trainer: Coqui's).
@@ -101,11 +101,6 @@ def test_wheel_installs_its_top_level_packages(installed: dict[str, Path]) -> No
     assert _installed_top_level(installed["site"]) == set(shipped.TOP_LEVEL_PACKAGES)
 
 
-@pytest.mark.xfail(
-    bool(set(shipped.TOP_LEVEL_PACKAGES) & TAKEN),
-    reason="the namespace rename of issue 21 (runtime.core.shipped.TOP_LEVEL_PACKAGES) is not done yet",
-    strict=True,
-)
 def test_wheel_installs_no_name_taken_on_pypi(installed: dict[str, Path]) -> None:
     assert not _installed_top_level(installed["site"]) & TAKEN
 
@@ -116,7 +111,7 @@ def test_installed_runtime_replays_a_shipped_flight_from_elsewhere(installed: di
         [
             str(bin_dir / "python"),
             "-c",
-            "import runtime.core.shipped as s; print(s.__file__, s.models_dir())",
+            "import quadnet.runtime.core.shipped as s; print(s.__file__, s.models_dir())",
         ],
         elsewhere,
     ).stdout.split()

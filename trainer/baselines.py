@@ -1,5 +1,6 @@
-"""Baselines the networks must beat, on the same epochs (``runtime.core.labels``): the constant predictor and
-the model-based quadrotor dead reckoning (QDR). The straight-line INS lives in ``trainer.strapdown``.
+"""Baselines the networks must beat, on the same epochs (``quadnet.runtime.core.labels``): the constant
+predictor and the model-based quadrotor dead reckoning (QDR). The straight-line INS lives in
+``quadnet.trainer.strapdown``.
 
 Model-based QDR follows the pedestrian-dead-reckoning idea the lab's QDR/QuadNet papers start from: the
 quadrotor flies a periodic trajectory, the accelerometer magnitude peaks once per cycle, and the distance
@@ -7,7 +8,7 @@ of one peak-to-peak cycle is Weinberg's step length G * (a_max - a_min) ** (1/4)
 calibrated on training flights. Here:
 
 - the signal is |acc| of the RDA window (per-axis mean of the chosen IMUs' windows, the
-  ``runtime.core.windows`` definition), epoch after epoch, smoothed by a centred moving average;
+  ``quadnet.runtime.core.windows`` definition), epoch after epoch, smoothed by a centred moving average;
 - peaks are local maxima at least ``min_height_mps2`` above the segment's mean, greedily thinned (highest
   first) to ``min_peak_distance_s`` apart; each pair of consecutive peaks is one cycle, its a_max - a_min
   taken on the smoothed signal between them;
@@ -29,12 +30,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
-from runtime.core.flight import FlightLog
-from runtime.core.labels import EpochLabels, check_task, epoch_labels
-from runtime.core.scoring import Metrics, metrics
-from runtime.core.timebase import imu_times_s
-from runtime.core.windows import DEFAULT_WINDOW, WindowSpec, average_windows, channel_values, imu_window
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.flight import FlightLog
+from quadnet.runtime.core.labels import EpochLabels, check_task, epoch_labels
+from quadnet.runtime.core.scoring import Metrics, metrics
+from quadnet.runtime.core.timebase import imu_times_s
+from quadnet.runtime.core.windows import (
+    DEFAULT_WINDOW,
+    WindowSpec,
+    average_windows,
+    channel_values,
+    imu_window,
+)
 
 WEINBERG_EXPONENT = 0.25
 

@@ -10,10 +10,10 @@ import shlex
 import sys
 from collections.abc import Sequence
 
-from runtime import version_line
-from runtime.core.errors import QuadnetError
-from runtime.edge.arguments import show_defaults
-from runtime.edge.process import EXIT_INTERRUPTED
+from quadnet.runtime import version_line
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.edge.arguments import show_defaults
+from quadnet.runtime.edge.process import EXIT_INTERRUPTED
 
 DESCRIPTION = (
     "QuadNet-MIMU trainer: import flights, train QuadNet on the paper's splits, export ONNX models with "
@@ -25,13 +25,13 @@ TRAIN_EXTRA = ("torch", "onnx", "matplotlib")
 INSTALL_TRAIN = "pip install 'quadnet-mimu[train]' (in a checkout: pip install -e '.[train]')"
 # subcommand module -> each defines register(subparsers) and sets args.run
 COMMAND_MODULES = (
-    "trainer.importer",
-    "trainer.xsens",
-    "trainer.experiments",
-    "trainer.export",
-    "trainer.reproduce",
-    "trainer.crossval",
-    "trainer.contract",
+    "quadnet.trainer.importer",
+    "quadnet.trainer.xsens",
+    "quadnet.trainer.experiments",
+    "quadnet.trainer.export",
+    "quadnet.trainer.reproduce",
+    "quadnet.trainer.crossval",
+    "quadnet.trainer.contract",
 )
 
 

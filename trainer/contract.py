@@ -1,12 +1,12 @@
 """Every ONNX file stamped with its manifest entry's contract, and ``trainer stamp`` (the same on a models
 directory in place).
 
-``stamp_entry`` is the one writer, used by ``trainer export`` for new files and by ``trainer stamp`` for
-files exported before: it puts ``runtime.core.contract.metadata`` into ``metadata_props`` (other keys, e.g.
-the quantizer's, kept) and a doc string, lowers the IR version to one the declared minimum onnxruntime
-loads (``runtime.edge.inference.MAX_IR``; ``onnx.helper.make_model`` stamps the newest IR whatever the
-opset), declares a prefix graph's outputs with their real shapes (torch's exporter reuses the batch symbol
-for their time axis), and checks on real windows that every output is bit for bit what it was.
+``stamp_entry`` is the one writer, used by ``trainer export`` for new files and by ``trainer stamp`` for files
+exported before: it puts ``quadnet.runtime.core.contract.metadata`` into ``metadata_props`` (other keys, e.g.
+the quantizer's, kept) and a doc string, lowers the IR version to one the declared minimum onnxruntime loads
+(``quadnet.runtime.edge.inference.MAX_IR``; ``onnx.helper.make_model`` stamps the newest IR whatever the
+opset), declares a prefix graph's outputs with their real shapes (torch's exporter reuses the batch symbol for
+their time axis), and checks on real windows that every output is bit for bit what it was.
 """
 
 from __future__ import annotations
@@ -17,12 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.core.contract import PREFIX, doc_string, file_of, metadata
-from runtime.core.errors import QuadnetError
-from runtime.core.manifest import FileRef, ModelEntry, read_manifest, sha256_hex, write_manifest
-from runtime.core.windows import WindowSpec, epoch_windows, model_rows, to_model_input
-from runtime.edge.inference import MAX_IR, ORT_MINIMUM, onnx_session
-from trainer.splits import FLIGHTS_DIR, flight_file
+from quadnet.runtime.core.contract import PREFIX, doc_string, file_of, metadata
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.manifest import FileRef, ModelEntry, read_manifest, sha256_hex, write_manifest
+from quadnet.runtime.core.windows import WindowSpec, epoch_windows, model_rows, to_model_input
+from quadnet.runtime.edge.inference import MAX_IR, ORT_MINIMUM, onnx_session
+from quadnet.trainer.splits import FLIGHTS_DIR, flight_file
 
 
 def stamp_contract(model, entry: ModelEntry, role: str):
@@ -115,7 +115,7 @@ def flight_rows(flight, spec: WindowSpec) -> list[np.ndarray]:
 
 def check_windows(flights_dir: Path, entry: ModelEntry) -> np.ndarray:
     """The entry's test flight as model input (``flight_rows``): what the outputs are checked on."""
-    from runtime.flightlog import read_flight
+    from quadnet.runtime.flightlog import read_flight
 
     folder, test = entry.split.get("folder", entry.trajectory), entry.split.get("test")
     if isinstance(test, dict) and test:  # a model of several folders (displacement): the first one's

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
-from trainer.recipe import recipe
-from trainer.runs import RUNS_DIR
-from trainer.splits import FLIGHTS_DIR, Experiment, Split, flight_file, split_flights
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.trainer.recipe import recipe
+from quadnet.trainer.runs import RUNS_DIR
+from quadnet.trainer.splits import FLIGHTS_DIR, Experiment, Split, flight_file, split_flights
 
 TASKS_OF = {"horizontal": ("distance",), "vertical": ("distance", "height")}
 
@@ -36,11 +36,11 @@ def folds_of(paths: list[int], k: int) -> list[list[int]]:
 
 
 def run_fold(folder: str, task: str, held_out: list[int], paths: list[int], args: argparse.Namespace) -> dict:
-    from runtime.flightlog import read_flight
-    from trainer.baselines import constant_baseline
-    from trainer.evaluate import evaluate_flight
-    from trainer.experiments import train_experiment
-    from trainer.runs import load_run
+    from quadnet.runtime.flightlog import read_flight
+    from quadnet.trainer.baselines import constant_baseline
+    from quadnet.trainer.evaluate import evaluate_flight
+    from quadnet.trainer.experiments import train_experiment
+    from quadnet.trainer.runs import load_run
 
     rest = [p for p in paths if p not in held_out]
     inner = split_flights(rest, rest[0])  # the rule needs a "test"; put rest[0] back into training
@@ -131,7 +131,7 @@ def write_reports(results: dict, reports_dir: Path, k: int) -> Path:
             )
     md = reports_dir / "crossval.md"
     md.write_text("\n".join(lines) + "\n")
-    from trainer.displacement_crossval import resplice
+    from quadnet.trainer.displacement_crossval import resplice
 
     resplice(reports_dir)  # the displacement path's section, when `--model displacement` has run
     return md
@@ -184,13 +184,13 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     if args.model == "displacement":
-        from trainer.displacement_crossval import run as run_displacement
+        from quadnet.trainer.displacement_crossval import run as run_displacement
 
         return run_displacement(args)
     if args.members is not None:
         raise QuadnetError("--members is for --model displacement (the scalar runs use the shipped recipe's)")
 
-    from trainer.samples import flight_paths
+    from quadnet.trainer.samples import flight_paths
 
     torch.set_num_threads(2)
     t0 = time.perf_counter()

@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
-from runtime.core.timebase import WRAP_US, unwrap_us
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.timebase import WRAP_US, unwrap_us
 
 MAX_LOGGED_ROWS = 100  # dropped rows kept verbatim in `repairs`, per file and reason
 

@@ -1,14 +1,14 @@
 """The displacement model: training and its per-epoch evaluation.
 
-The edge QuadNet with a 6-wide head (``trainer.model.DisplacementNet``) learns each window's displacement
-in the label frame (``runtime.core.labels.displacement_labels``: forward, left, up, metres) and each axis'
-uncertainty, as learned inertial odometry does (TLIO): mean-squared error for ``warmup_epochs`` (the
-log-variance head learning on the detached means meanwhile), then the Gaussian negative log-likelihood.
-Inputs and augmentations are the scalar models' (``trainer.training.augmented_batch``: random IMU subsets
-averaged, each IMU shifted by up to 3 samples, half the examples as a 60 Hz stream), on the raw body-frame
-windows (rotating them into a gravity-aligned yaw frame first was much worse on validation: it removes the
-body tilt that tells nose-first from tail-first flight). No early stopping: every member runs its epochs,
-so an out-of-fold figure carries no selection. The members (seeds) make one model, their mixture.
+The edge QuadNet with a 6-wide head (``quadnet.trainer.model.DisplacementNet``) learns each window's
+displacement in the label frame (``quadnet.runtime.core.labels.displacement_labels``: forward, left, up,
+metres) and each axis' uncertainty, as learned inertial odometry does (TLIO): mean-squared error for
+``warmup_epochs`` (the log-variance head learning on the detached means meanwhile), then the Gaussian negative
+log-likelihood. Inputs and augmentations are the scalar models' (``quadnet.trainer.training.augmented_batch``:
+random IMU subsets averaged, each IMU shifted by up to 3 samples, half the examples as a 60 Hz stream), on the
+raw body-frame windows (rotating them into a gravity-aligned yaw frame first was much worse on validation: it
+removes the body tilt that tells nose-first from tail-first flight). No early stopping: every member runs its
+epochs, so an out-of-fold figure carries no selection. The members (seeds) make one model, their mixture.
 
 ``evaluate_displacement`` scores a model on a flight's evaluation epochs, as the runtime forms them.
 """
@@ -25,15 +25,15 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from runtime.core.errors import QuadnetError
-from runtime.core.flight import FlightLog
-from runtime.core.labels import DISPLACEMENT, displacement_labels, task_labels
-from runtime.core.scoring import rmse
-from runtime.core.windows import DEFAULT_WINDOW, WindowSpec, epoch_mixtures, epoch_windows
-from trainer.model import DisplacementEnsemble, DisplacementNet, get_config
-from trainer.recipe import Recipe, TrainSettings
-from trainer.samples import FlightWindows
-from trainer.training import augmented_batch, input_statistics, make_pool, seed_everything
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.flight import FlightLog
+from quadnet.runtime.core.labels import DISPLACEMENT, displacement_labels, task_labels
+from quadnet.runtime.core.scoring import rmse
+from quadnet.runtime.core.windows import DEFAULT_WINDOW, WindowSpec, epoch_mixtures, epoch_windows
+from quadnet.trainer.model import DisplacementEnsemble, DisplacementNet, get_config
+from quadnet.trainer.recipe import Recipe, TrainSettings
+from quadnet.trainer.samples import FlightWindows
+from quadnet.trainer.training import augmented_batch, input_statistics, make_pool, seed_everything
 
 LOG_VAR_LIMITS = (-12.0, 8.0)  # of the normalized targets: keeps the NLL finite on outliers
 

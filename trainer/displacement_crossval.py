@@ -1,18 +1,18 @@
 """`trainer crossval --model displacement`: the displacement path against the scalar path, k folds by flight.
 
 Fold i holds out the flights at sorted positions i, i+k, ... of each folder (the folds of the scalar
-cross-validation, ``trainer.crossval.folds_of``). On the other flights of both folders it trains one joint
-displacement model (``trainer.displacement_run.train_joint``) and today's scalar models (the shipped recipe,
-``trainer.experiments.train_experiment``: distance per folder, height on vertical), exports all of them into
-the fold's own models directory as ``trainer export`` does, and runs every held-out flight through the
-runtime's offline runner on both paths (``trainer.displacement_report``). So the figures are the runtime's,
-on the same flights and folds for both paths.
+cross-validation, ``quadnet.trainer.crossval.folds_of``). On the other flights of both folders it trains one
+joint displacement model (``quadnet.trainer.displacement_run.train_joint``) and today's scalar models (the
+shipped recipe, ``quadnet.trainer.experiments.train_experiment``: distance per folder, height on vertical),
+exports all of them into the fold's own models directory as ``trainer export`` does, and runs every held-out
+flight through the runtime's offline runner on both paths (``quadnet.trainer.displacement_report``). So the
+figures are the runtime's, on the same flights and folds for both paths.
 
 Each fold's models are kept (``runs/crossval/displacement/fold-*/models``): a fold whose models are there is
 not trained again, only evaluated (the runtime may have changed since), so the tables can be made again
 without retraining. Each held-out flight also runs the GNSS protocols A-D through the runtime
-(``trainer.protocols``). The section goes into ``reports/crossval.md`` (between its markers; the scalar
-tables are kept), the protocol tables into ``reports/protocols.md``, and the figures into
+(``quadnet.trainer.protocols``). The section goes into ``reports/crossval.md`` (between its markers; the
+scalar tables are kept), the protocol tables into ``reports/protocols.md``, and the figures into
 ``reports/crossval_displacement.json``.
 """
 
@@ -26,10 +26,10 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from runtime.core.errors import QuadnetError
-from runtime.core.labels import DISPLACEMENT
-from trainer.crossval import TASKS_OF, folds_of
-from trainer.splits import Experiment, Split, flight_file, split_flights
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.labels import DISPLACEMENT
+from quadnet.trainer.crossval import TASKS_OF, folds_of
+from quadnet.trainer.splits import Experiment, Split, flight_file, split_flights
 
 FOLDERS = ("horizontal", "vertical")
 # Members per fold (both paths): the shipped models have 4; 2 keep a 5-fold run near 20 minutes on two
@@ -40,7 +40,7 @@ JSON_NAME = "crossval_displacement.json"
 
 def joint_folds(flights_dir: Path, k: int) -> tuple[dict[str, list[int]], list[dict[str, list[int]]]]:
     """(every flight by folder, the folds: fold i holds out folds_of(folder)[i] of each folder)."""
-    from trainer.samples import flight_paths
+    from quadnet.trainer.samples import flight_paths
 
     paths = {f: sorted(flight_paths(flights_dir, f)) for f in FOLDERS}
     per_folder = {f: folds_of(paths[f], k) for f in FOLDERS}
@@ -58,8 +58,8 @@ def train_scalar(
 ) -> Path:
     """Today's scalar recipe on a folder's flights but ``held_out`` (validation flights for early stopping
     taken out of them by the usual rule, as ``trainer crossval`` does)."""
-    from trainer.experiments import train_experiment
-    from trainer.recipe import recipe
+    from quadnet.trainer.experiments import train_experiment
+    from quadnet.trainer.recipe import recipe
 
     rest = [p for p in paths if p not in held_out]
     inner = split_flights(rest, rest[0])  # the rule needs a "test"; put rest[0] back into training
@@ -79,10 +79,10 @@ def train_scalar(
 
 
 def run_fold(held: dict[str, list[int]], paths: dict[str, list[int]], args, cache: dict) -> dict[str, Any]:
-    from runtime.core.manifest import write_manifest
-    from trainer.displacement_run import RUN, JointSplit, train_joint
-    from trainer.export import export_run
-    from trainer.recipe import displacement_recipe
+    from quadnet.runtime.core.manifest import write_manifest
+    from quadnet.trainer.displacement_run import RUN, JointSplit, train_joint
+    from quadnet.trainer.export import export_run
+    from quadnet.trainer.recipe import displacement_recipe
 
     fold_dir = Path(args.runs) / "crossval" / DISPLACEMENT / fold_tag(held)
     models_dir = fold_dir / "models"
@@ -123,11 +123,11 @@ def evaluate_fold(
     held: dict[str, list[int]], models_dir: Path, args, train_s: float | None
 ) -> dict[str, Any]:
     """Every held-out flight of a fold through the runtime with the fold's models: both paths, and the GNSS
-    protocols (``trainer.protocols``)."""
-    from runtime.edge.runner import capture_log
-    from runtime.flightlog import read_flight
-    from trainer.displacement_report import PATHS, both_paths, flight_row
-    from trainer.protocols import flight_figures, without_series
+    protocols (``quadnet.trainer.protocols``)."""
+    from quadnet.runtime.edge.runner import capture_log
+    from quadnet.runtime.flightlog import read_flight
+    from quadnet.trainer.displacement_report import PATHS, both_paths, flight_row
+    from quadnet.trainer.protocols import flight_figures, without_series
 
     t0 = time.perf_counter()
     flights = []
@@ -151,8 +151,8 @@ def evaluate_fold(
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from trainer.displacement_report import crossval_section, splice
-    from trainer.recipe import displacement_recipe
+    from quadnet.trainer.displacement_report import crossval_section, splice
+    from quadnet.trainer.recipe import displacement_recipe
 
     torch.set_num_threads(2)
     if args.members is None:
@@ -200,7 +200,7 @@ def run(args: argparse.Namespace) -> int:
     (reports / JSON_NAME).write_text(json.dumps(result, indent=1))
     md = reports / "crossval.md"
     splice(md, lines)
-    from trainer.protocols import write_crossval_protocols
+    from quadnet.trainer.protocols import write_crossval_protocols
 
     protocols = write_crossval_protocols(reports, result)
     print(f"wrote {md}, {protocols} and {reports / JSON_NAME} ({time.perf_counter() - t0:.0f} s)")
@@ -209,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
 
 def resplice(reports_dir: Path) -> None:
     """Put the last displacement section back into a crossval.md the scalar cross-validation rewrote."""
-    from trainer.displacement_report import splice
+    from quadnet.trainer.displacement_report import splice
 
     path = Path(reports_dir) / JSON_NAME
     if path.is_file():

@@ -1,8 +1,8 @@
 """A displacement run -> ``models/any_displacement.onnx`` (+ its streaming pair and int8 copy) and their
-manifest entries, as ``trainer.export`` does for the scalar runs.
+manifest entries, as ``quadnet.trainer.export`` does for the scalar runs.
 
 Input ``imu`` float32 [N, 6, 120] raw SI; output ``displacement`` float32 [N, 6]: forward, left, up (m) in
-the label frame (``runtime.core.labels.DISPLACEMENT_FRAME``, written into the entry) and their
+the label frame (``quadnet.runtime.core.labels.DISPLACEMENT_FRAME``, written into the entry) and their
 log-variances (ln m^2), the members' mixture. Checked against torch on real windows of the training
 flights (whole graph, streaming pair, int8 on the test flights), then stamped with the entry's contract.
 """
@@ -13,12 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.core.labels import DISPLACEMENT
-from runtime.core.manifest import ANY_TRAJECTORY, DISPLACEMENT_OUTPUT, ModelEntry, model_name
-from runtime.core.windows import WindowSpec
-from runtime.edge.sessions import onnx_session
-from trainer.contract import stamp_entry
-from trainer.export import (
+from quadnet.runtime.core.labels import DISPLACEMENT
+from quadnet.runtime.core.manifest import ANY_TRAJECTORY, DISPLACEMENT_OUTPUT, ModelEntry, model_name
+from quadnet.runtime.core.windows import WindowSpec
+from quadnet.runtime.edge.sessions import onnx_session
+from quadnet.trainer.contract import stamp_entry
+from quadnet.trainer.export import (
     export_onnx,
     export_streaming,
     file_ref,
@@ -27,7 +27,7 @@ from trainer.export import (
     quantize_int8,
     sampled_rows,
 )
-from trainer.splits import flight_file
+from quadnet.trainer.splits import flight_file
 
 
 def calibration_windows(
@@ -41,10 +41,10 @@ def calibration_windows(
 def export_displacement_run(
     run_dir: Path, models_dir: Path, flights_dir: Path, int8: bool, command: str, calib_windows: int = 512
 ) -> list[ModelEntry]:
-    from runtime.flightlog import read_flight
-    from trainer.displacement import evaluate_displacement
-    from trainer.displacement_run import RUN, load_displacement_run
-    from trainer.evaluate import as_predictor
+    from quadnet.runtime.flightlog import read_flight
+    from quadnet.trainer.displacement import evaluate_displacement
+    from quadnet.trainer.displacement_run import RUN, load_displacement_run
+    from quadnet.trainer.evaluate import as_predictor
 
     model, s = load_displacement_run(run_dir)
     trained_by = s.command or f"trainer reproduce --only {DISPLACEMENT} ({RUN})"

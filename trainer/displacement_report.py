@@ -4,7 +4,7 @@ sections of ``reports/paper_tables.md`` and ``reports/crossval.md``, and the tes
 A flight is run twice with the same models directory: the runtime's default (the displacement model, the
 height model's up on vertical flights) and ``--model distance`` (the paper's scalar path), both with RDA of
 every healthy IMU and the sensor heading, through the runtime's navigation filter with the fixes of the first
-5 s (a dataset replay's default, protocol A; the other protocols: ``trainer.protocols``).
+5 s (a dataset replay's default, protocol A; the other protocols: ``quadnet.trainer.protocols``).
 
 The issue's targets (``TARGETS``) are checked where the figures are made; where one is missed the section
 says by how much, and what the validation study tried (``TRIED``) and found the floor to be (``FLOOR``):
@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.core.labels import DISPLACEMENT
+from quadnet.runtime.core.labels import DISPLACEMENT
 
 PATHS = (DISPLACEMENT, "distance")  # --model of the runtime: the displacement path, the scalar path
 # (figure, limit, unit): planar final error % of distance flown (crossval median, each test flight), down
@@ -60,13 +60,13 @@ TRIED = (
 
 
 def run_flight(log_path: Path, models_dir: Path, model: str, capture: Any = None) -> dict[str, Any]:
-    """One flight through the runtime's offline runner on one path: its summary and per-epoch series
-    (each position at its epoch's end; truth on the IMU clock). ``capture``: the flight already through the
-    runner's tracker and models (``runtime.edge.runner.capture_log``: the same estimates, run once for this
-    and the GNSS protocols)."""
-    from runtime.core.timebase import truth_times_s
-    from runtime.edge.runner import navigate, run_log_detailed, settings_for_log, summarize
-    from runtime.flightlog import read_flight
+    """One flight through the runtime's offline runner on one path: its summary and per-epoch series (each
+    position at its epoch's end; truth on the IMU clock). ``capture``: the flight already through the runner's
+    tracker and models (``quadnet.runtime.edge.runner.capture_log``: the same estimates, run once for this and
+    the GNSS protocols)."""
+    from quadnet.runtime.core.timebase import truth_times_s
+    from quadnet.runtime.edge.runner import navigate, run_log_detailed, settings_for_log, summarize
+    from quadnet.runtime.flightlog import read_flight
 
     if capture is not None:
         result = navigate(capture)
@@ -235,7 +235,7 @@ def test_section(tests: dict[str, dict[str, Any]], figures: list[Path]) -> list[
 
 
 def folds_run(result: dict[str, Any]) -> str:
-    """"5-fold", or "4 of 5 folds" when --max-folds stopped short (the flights of the others are not in)."""
+    """ "5-fold", or "4 of 5 folds" when --max-folds stopped short (the flights of the others are not in)."""
     k, n = result["folds_k"], len(result["folds"])
     return f"{k}-fold" if n == k else f"{n} of {k} folds"
 
@@ -400,8 +400,8 @@ def plot_test_flight(reports_dir: Path, key: str, runs: dict[str, dict[str, Any]
 
 def test_flights(models_dir: Path, flights_dir: Path) -> dict[str, dict[str, Any]]:
     """The paper's two test flights (H4, V9) on both paths."""
-    from trainer.displacement_run import TEST
-    from trainer.splits import flight_file
+    from quadnet.trainer.displacement_run import TEST
+    from quadnet.trainer.splits import flight_file
 
     return {
         f"{folder}_{p:02d}": both_paths(flight_file(flights_dir, folder, p), models_dir)

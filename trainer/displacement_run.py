@@ -6,7 +6,7 @@ flight of both folders (the paper's test flights, horizontal 4 and vertical 9, h
 needs no trajectory for it. The run folder
 ``runs/HV-displacement/`` holds ``best.pt`` and ``summary.json`` (a ``DisplacementSummary``: the recipe, the
 split, the per-epoch figures on the test flights, at 120 Hz and as a 60 Hz stream); ``trainer export``
-(``trainer.displacement_export``) turns it into ``models/any_displacement*.onnx``.
+(``quadnet.trainer.displacement_export``) turns it into ``models/any_displacement*.onnx``.
 """
 
 from __future__ import annotations
@@ -16,13 +16,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from runtime.core.errors import QuadnetError
-from runtime.core.labels import DISPLACEMENT
-from runtime.core.windows import WindowSpec
-from trainer.recipe import Recipe, TrainSettings
-from trainer.runs import CHECKPOINT, RETRAIN, SUMMARY, source_commit, write_run
-from trainer.samples import SampleSettings, flight_paths
-from trainer.splits import FLIGHTS_DIR, flight_file, get_experiment
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.labels import DISPLACEMENT
+from quadnet.runtime.core.windows import WindowSpec
+from quadnet.trainer.recipe import Recipe, TrainSettings
+from quadnet.trainer.runs import CHECKPOINT, RETRAIN, SUMMARY, source_commit, write_run
+from quadnet.trainer.samples import SampleSettings, flight_paths
+from quadnet.trainer.splits import FLIGHTS_DIR, flight_file, get_experiment
 
 EXPERIMENT = "HV"
 FOLDERS = ("horizontal", "vertical")
@@ -70,7 +70,7 @@ class DisplacementSummary:
     members: int
     params: int
     split: JointSplit
-    test: dict[str, dict[str, Any]]  # flight name -> trainer.displacement.evaluate_displacement
+    test: dict[str, dict[str, Any]]  # flight name -> quadnet.trainer.displacement.evaluate_displacement
     test_60hz: dict[str, dict[str, Any]]  # flight name -> its table, the flight as a 60 Hz stream
     seconds: dict[str, float]
     history: tuple[list[dict[str, Any]], ...]
@@ -152,8 +152,8 @@ class DisplacementSummary:
 
 
 def _windows(flights_dir: Path, folder: str, path: int, samples: SampleSettings, cache: dict):
-    from runtime.flightlog import read_flight
-    from trainer.samples import flight_windows
+    from quadnet.runtime.flightlog import read_flight
+    from quadnet.trainer.samples import flight_windows
 
     key = (DISPLACEMENT, folder, path, samples)
     if key not in cache:
@@ -174,10 +174,10 @@ def train_joint(
 ) -> Path:
     """Train the ensemble on the split's training flights, score it on its test (or held-out) flights,
     write the run folder; returns it."""
-    from runtime.flightlog import read_flight
-    from trainer.displacement import evaluate_displacement, train_ensemble
-    from trainer.evaluate import as_predictor, decimated
-    from trainer.model import count_parameters
+    from quadnet.runtime.flightlog import read_flight
+    from quadnet.trainer.displacement import evaluate_displacement, train_ensemble
+    from quadnet.trainer.evaluate import as_predictor, decimated
+    from quadnet.trainer.model import count_parameters
 
     cache = {} if cache is None else cache
     t0 = time.perf_counter()
@@ -234,7 +234,7 @@ def load_displacement_run(run_dir: Path):
     """(the DisplacementEnsemble in eval mode, its summary) of a run folder (weights_only)."""
     import torch
 
-    from trainer.model import DisplacementEnsemble, ModelConfig
+    from quadnet.trainer.model import DisplacementEnsemble, ModelConfig
 
     run_dir = Path(run_dir)
     if not (run_dir / CHECKPOINT).is_file():

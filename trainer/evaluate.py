@@ -1,7 +1,8 @@
 """Per-epoch evaluation on a flight's non-overlapping 1 s epochs, exactly as the live runtime forms them.
 
-The epochs, their windows and the RDA/ARA model input are ``runtime.core.windows``' (``epoch_windows``,
-``EpochWindows.inputs``), the labels ``runtime.core.labels``', the metrics ``runtime.core.scoring``'.
+The epochs, their windows and the RDA/ARA model input are ``quadnet.runtime.core.windows``'
+(``epoch_windows``, ``EpochWindows.inputs``), the labels ``quadnet.runtime.core.labels``', the metrics
+``quadnet.runtime.core.scoring``'.
 
 Metrics (the paper's Tables 3-8): per-epoch RMSE, max |error| and STD of the error, for every IMU count n,
 averaged over all combinations of n IMUs (two IMUs = the mean over the six pairs).
@@ -15,12 +16,19 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
-from runtime.core.flight import FlightLog
-from runtime.core.labels import task_labels
-from runtime.core.scoring import metrics
-from runtime.core.windows import DEFAULT_WINDOW, MODES, EpochWindows, WindowSpec, epoch_outputs, epoch_windows
-from runtime.edge.inference import onnx_session
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.flight import FlightLog
+from quadnet.runtime.core.labels import task_labels
+from quadnet.runtime.core.scoring import metrics
+from quadnet.runtime.core.windows import (
+    DEFAULT_WINDOW,
+    MODES,
+    EpochWindows,
+    WindowSpec,
+    epoch_outputs,
+    epoch_windows,
+)
+from quadnet.runtime.edge.inference import onnx_session
 
 Predictor = Callable[[np.ndarray], np.ndarray]  # float32 [N, 6, T] -> [N] metres ([N, 6] displacement)
 # Offline evaluation runs whole flights in one batch: both cores.

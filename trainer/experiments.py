@@ -2,7 +2,7 @@
 
 A run is an ensemble of ``recipe.members`` QuadNets (member i early-stopped on the i-th fold of the
 training flights), evaluated on the test flight (offset-corrected labels, the paper's labels, and the
-flight as a 60 Hz stream) and written with ``trainer.runs.write_run``.
+flight as a 60 Hz stream) and written with ``quadnet.trainer.runs.write_run``.
 """
 
 from __future__ import annotations
@@ -15,12 +15,12 @@ from typing import Any
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
-from runtime.core.labels import DISPLACEMENT
-from runtime.core.manifest import SCALAR_TASKS
-from trainer.recipe import Recipe, add_recipe_options, displacement_recipe_from_args, recipe_from_args
-from trainer.runs import RUNS_DIR, RunSummary, read_summary, run_name, source_commit, write_run
-from trainer.splits import (
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.labels import DISPLACEMENT
+from quadnet.runtime.core.manifest import SCALAR_TASKS
+from quadnet.trainer.recipe import Recipe, add_recipe_options, displacement_recipe_from_args, recipe_from_args
+from quadnet.trainer.runs import RUNS_DIR, RunSummary, read_summary, run_name, source_commit, write_run
+from quadnet.trainer.splits import (
     EXPERIMENTS,
     FLIGHTS_DIR,
     Experiment,
@@ -44,11 +44,11 @@ def train_experiment(
     command: str = "",
 ) -> Path:
     """Train, evaluate on validation and test flights, write the run folder; returns it."""
-    from runtime.flightlog import read_flight
-    from trainer.evaluate import decimated, evaluate_flight
-    from trainer.model import QuadNetEnsemble, count_parameters
-    from trainer.samples import flight_paths, flight_windows
-    from trainer.training import train
+    from quadnet.runtime.flightlog import read_flight
+    from quadnet.trainer.evaluate import decimated, evaluate_flight
+    from quadnet.trainer.model import QuadNetEnsemble, count_parameters
+    from quadnet.trainer.samples import flight_paths, flight_windows
+    from quadnet.trainer.training import train
 
     if task not in experiment.tasks:
         raise QuadnetError(f"experiment {experiment.name} has no task {task!r} (has {experiment.tasks})")
@@ -137,8 +137,8 @@ def half_rate_validation(
     results: list, folds: list[Split], paths: dict[int, Path], task: str, samples: Any
 ) -> dict:
     """Out-of-fold RMSE (RDA of all healthy IMUs) of each member on its validation flights at 60 Hz."""
-    from runtime.flightlog import read_flight
-    from trainer.evaluate import decimated, evaluate_flight
+    from quadnet.runtime.flightlog import read_flight
+    from quadnet.trainer.evaluate import decimated, evaluate_flight
 
     sq, n = 0.0, 0
     for r, fold in zip(results, folds, strict=True):
@@ -196,13 +196,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
-# The displacement model's experiment: one model for both flight types (trainer.displacement_run).
+# The displacement model's experiment: one model for both flight types (quadnet.trainer.displacement_run).
 JOINT = "HV"
 
 
 def run_displacement(args: argparse.Namespace) -> int:
-    """`trainer train HV displacement`: the joint displacement run (``trainer.displacement_run``)."""
-    from trainer.displacement_run import joint_split, train_joint
+    """`trainer train HV displacement`: the joint displacement run (``quadnet.trainer.displacement_run``)."""
+    from quadnet.trainer.displacement_run import joint_split, train_joint
 
     if args.experiment != JOINT or args.task != DISPLACEMENT:
         raise QuadnetError(
@@ -222,7 +222,7 @@ def run_displacement(args: argparse.Namespace) -> int:
         args.flights,
         command=args.command_line,
     )
-    from trainer.displacement_run import read_displacement_summary
+    from quadnet.trainer.displacement_run import read_displacement_summary
 
     s = read_displacement_summary(run_dir)
     parts = []

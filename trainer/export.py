@@ -1,13 +1,13 @@
 """Trained runs -> ONNX files and ``models/manifest.json`` (the runtime's only source of model facts).
 
-``trainer export`` exports the shipped runs (``runs/<name>/best.pt`` + ``summary.json`` written by
-``trainer train``): input ``imu`` float32 [N, 6, 120] raw SI units, dynamic N; output ``delta`` float32 [N]
-metres; normalization in the graph. Each file is checked (``onnx.checker``) and run through onnxruntime
-against torch on real windows of its training flights before it is listed. ``--int8`` adds a statically
-quantized copy (QDQ, per-channel weights), calibrated on training windows. Each float32 model also gets
-its streaming pair (``trainer.streaming``: ``*_prefix.onnx`` and ``*_close.onnx``), checked the same way
-against torch and listed under the entry's ``streaming``. Every file is then stamped with its entry's
-contract (``trainer.contract``: metadata, doc string, an IR version onnxruntime 1.20 loads).
+``trainer export`` exports the shipped runs (``runs/<name>/best.pt`` + ``summary.json`` written by ``trainer
+train``): input ``imu`` float32 [N, 6, 120] raw SI units, dynamic N; output ``delta`` float32 [N] metres;
+normalization in the graph. Each file is checked (``onnx.checker``) and run through onnxruntime against torch
+on real windows of its training flights before it is listed. ``--int8`` adds a statically quantized copy (QDQ,
+per-channel weights), calibrated on training windows. Each float32 model also gets its streaming pair
+(``quadnet.trainer.streaming``: ``*_prefix.onnx`` and ``*_close.onnx``), checked the same way against torch
+and listed under the entry's ``streaming``. Every file is then stamped with its entry's contract
+(``quadnet.trainer.contract``: metadata, doc string, an IR version onnxruntime 1.20 loads).
 
 The torch exporter used is the TorchScript one (``dynamo=False``): the dynamo exporter of torch 2.13 needs
 onnxscript, which is not a dependency of this project.
@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
-from runtime.core.labels import DISPLACEMENT
-from runtime.core.manifest import (
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.labels import DISPLACEMENT
+from quadnet.runtime.core.manifest import (
     INPUT_NAME,
     OUTPUT_NAME,
     RTOL,
@@ -37,11 +37,11 @@ from runtime.core.manifest import (
     sha256_hex,
     write_manifest,
 )
-from runtime.core.windows import WindowSpec, to_model_input
-from runtime.edge.inference import onnx_session
-from trainer.contract import flight_rows, stamp_entry
-from trainer.runs import RUNS_DIR, RunSummary, load_run, run_task
-from trainer.splits import FLIGHTS_DIR, flight_file
+from quadnet.runtime.core.windows import WindowSpec, to_model_input
+from quadnet.runtime.edge.inference import onnx_session
+from quadnet.trainer.contract import flight_rows, stamp_entry
+from quadnet.trainer.runs import RUNS_DIR, RunSummary, load_run, run_task
+from quadnet.trainer.splits import FLIGHTS_DIR, flight_file
 
 OPSET = 17
 SHIPPED_RUNS = ("D3-distance", "D4-distance", "D4-height", "HV-displacement")
@@ -106,7 +106,7 @@ def export_streaming(model, float_path: Path, x: np.ndarray, output_name: str = 
     import onnx
     import torch
 
-    from trainer.streaming import HEAD_INPUT, LAST_INPUT, close_graph, split, state_names
+    from quadnet.trainer.streaming import HEAD_INPUT, LAST_INPUT, close_graph, split, state_names
 
     prefix, _, n_states = split(model)
     names = state_names(n_states)
@@ -219,7 +219,7 @@ def calibration_windows(summary: RunSummary, flights_dir: Path, n: int, seed: in
 
 def sampled_rows(paths: list[Path], spec: WindowSpec, n: int, seed: int = 0) -> np.ndarray:
     """``n`` of these flights' model rows (each IMU's windows and their RDA mean), drawn at random."""
-    from runtime.flightlog import read_flight
+    from quadnet.runtime.flightlog import read_flight
 
     windows = []
     for path in paths:
@@ -233,10 +233,10 @@ def export_run(
     run_dir: Path, models_dir: Path, flights_dir: Path, int8: bool, command: str, calib_windows: int = 512
 ) -> list[ModelEntry]:
     """Export one trained run (checkpoint + summary) to ONNX (+ int8); returns its manifest entries."""
-    from trainer.evaluate import evaluate_flight
+    from quadnet.trainer.evaluate import evaluate_flight
 
     if run_task(run_dir) == DISPLACEMENT:
-        from trainer.displacement_export import export_displacement_run
+        from quadnet.trainer.displacement_export import export_displacement_run
 
         return export_displacement_run(run_dir, models_dir, flights_dir, int8, command, calib_windows)
 
@@ -281,7 +281,7 @@ def export_run(
     )
     entries = [entry]
     if int8:
-        from runtime.flightlog import read_flight
+        from quadnet.runtime.flightlog import read_flight
 
         q_name = model_name(trajectory, task, "int8")
         q_path = quantize_int8(onnx_path, Path(models_dir) / f"{q_name.replace('-', '_')}.onnx", calib)

@@ -3,7 +3,7 @@
 Source layout (see the dataset's DATA.md): ``{Horizontal,Vertical,StraightLine}/path_N/`` with
 ``IMU_1..4.csv`` (120 Hz), ``GT.csv`` (10 Hz) and, for StraightLine, ``GTExtended.csv``. Output:
 ``OUT/{horizontal,vertical,straight}/path_NN.mcap`` with topics ``imu/K`` and ``truth`` and a ``flight``
-metadata record (see runtime.flightlog).
+metadata record (see quadnet.runtime.flightlog).
 
 Lossless and honest: every numeric value of every row is written (float64), or the row is dropped,
 counted per reason and kept verbatim in the ``repairs`` metadata. Times are rounded to whole
@@ -22,15 +22,15 @@ from typing import Any
 
 import numpy as np
 
-from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuSample, Vector3
-from runtime.core.errors import QuadnetError
-from runtime.core.frames import GeodeticOrigin
-from runtime.core.timebase import WRAP_US
-from runtime.core.topics import TRUTH_TOPIC, imu_topic
-from runtime.flightlog import FLIGHT_METADATA, FlightLogWriter, encode_metadata
-from runtime.flightlog.foxglove import FoxgloveTopics
-from trainer.csvtable import Table, clean_times_us, read_table
-from trainer.offsets import DEFAULT_SEARCH, estimate_offset, imu_attitude
+from quadnet.contract.messages_pb2 import GroundTruth, ImuSample, Vector3
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.frames import GeodeticOrigin
+from quadnet.runtime.core.timebase import WRAP_US
+from quadnet.runtime.core.topics import TRUTH_TOPIC, imu_topic
+from quadnet.runtime.flightlog import FLIGHT_METADATA, FlightLogWriter, encode_metadata
+from quadnet.runtime.flightlog.foxglove import FoxgloveTopics
+from quadnet.trainer.csvtable import Table, clean_times_us, read_table
+from quadnet.trainer.offsets import DEFAULT_SEARCH, estimate_offset, imu_attitude
 
 SOURCE = "ansfl/Quadrotor-Dead-Reckoning-with-Multiple-Inertial-Sensors"
 LICENSE = "CC BY 4.0"

@@ -16,8 +16,8 @@ from dataclasses import dataclass, replace
 import torch
 from torch import nn
 
-from runtime.core.errors import QuadnetError
-from runtime.core.windows import CHANNELS, DEFAULT_WINDOW
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.windows import CHANNELS, DEFAULT_WINDOW
 
 
 @dataclass(frozen=True)

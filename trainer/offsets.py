@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
+from quadnet.runtime.core.errors import QuadnetError
 
 # Axis mapping, measured on the data (Horizontal path 4, zero lag): corr(GT roll, +Euler_X) = 0.97,
 # corr(GT pitch, -Euler_Y) = 0.97, and every other pairing below 0.3. The sensor's pitch is the

@@ -1,8 +1,10 @@
-"""The GNSS protocols A-D (``runtime.core.protocols``) through the runtime's offline path, beside baselines.
+"""The GNSS protocols A-D (``quadnet.runtime.core.protocols``) through the runtime's offline path, beside
+baselines.
 
-Each flight runs once through the runtime's decoder, tracker and models (``runtime.edge.runner.capture_log``)
-and then, per protocol, through a fresh navigator fed that protocol's fixes (``navigate``: the estimates of
-``runtime --replay LOG --gnss-...`` with that plan, a test checks it). For every flight and protocol:
+Each flight runs once through the runtime's decoder, tracker and models
+(``quadnet.runtime.edge.runner.capture_log``) and then, per protocol, through a fresh navigator fed that
+protocol's fixes (``navigate``: the estimates of ``runtime --replay LOG --gnss-...`` with that plan, a test
+checks it). For every flight and protocol:
 
 - A (GNSS for the first 5 s): the final planar error as % of the whole path, and the final down error;
 - B (the first half): the error at the end of the outage, m and % of the outage's own path;
@@ -33,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.core.protocols import PROTOCOLS, protocol_plan
+from quadnet.runtime.core.protocols import PROTOCOLS, protocol_plan
 
 # Issue 18's targets.
 TARGETS = {
@@ -112,7 +114,7 @@ class Truth:
 
     @classmethod
     def of(cls, log) -> Truth:
-        from runtime.core.timebase import truth_times_s
+        from quadnet.runtime.core.timebase import truth_times_s
 
         tr = log.truth
         ok = np.isfinite(tr.north_m) & np.isfinite(tr.east_m) & np.isfinite(tr.down_m)
@@ -205,7 +207,7 @@ def _baselines(ep: Epochs, truth: Truth, o, vertical: bool, vector: bool) -> dic
 
 def flight_figures(capture, log, settings=None) -> dict[str, Any]:
     """Every protocol's figures on one flight (a ``Capture`` of it) and the baselines."""
-    from runtime.edge.runner import navigate, summarize
+    from quadnet.runtime.edge.runner import navigate, summarize
 
     window_s = capture.models.spec.window_s
     vertical = capture.models.trajectory == "vertical" and capture.models.vector
@@ -282,8 +284,8 @@ def flight_figures(capture, log, settings=None) -> dict[str, Any]:
 
 
 def run_flight_protocols(log_path: Path, models_dir: Path, model: str | None = None, settings=None) -> dict:
-    from runtime.edge.runner import capture_log
-    from runtime.flightlog import read_flight
+    from quadnet.runtime.edge.runner import capture_log
+    from quadnet.runtime.flightlog import read_flight
 
     capture = capture_log(log_path, models_dir, "rda", model=model)
     return flight_figures(capture, read_flight(log_path), settings)
@@ -302,13 +304,13 @@ HEADER = """# Navigating with GNSS while it lasts: protocols A-D
 
 The runtime's navigation filter (`runtime/edge/navigation/`, README "How it navigates") on every held-out
 flight of the cross-validation and on the paper's two test flights, through the runtime's offline path
-(`trainer.protocols`): A GNSS for the first 5 s then none, B the first half then none, C lost from 25% to
-75% of the flight and back for the last quarter, D as B with one fix in ten replaced by a 30 m jump.
-Baselines from the same per-epoch model outputs: "today's rule", the runtime before the filter (a 5 s
-complex least-squares alignment, its angle whole and half its scale, the up-rate offset on vertical
-flights, the position reset to the truth at its end) on the 5 s before the outage (for A: the first 5 s,
-today's runtime exactly), and "last fix held still". The filter's noise values and gates were chosen on the
-cross-validation's held-out flights other than the test flights (H4, V9): those report, never select.
+(`quadnet.trainer.protocols`): A GNSS for the first 5 s then none, B the first half then none, C lost from 25%
+to 75% of the flight and back for the last quarter, D as B with one fix in ten replaced by a 30 m jump.
+Baselines from the same per-epoch model outputs: "today's rule", the runtime before the filter (a 5 s complex
+least-squares alignment, its angle whole and half its scale, the up-rate offset on vertical flights, the
+position reset to the truth at its end) on the 5 s before the outage (for A: the first 5 s, today's runtime
+exactly), and "last fix held still". The filter's noise values and gates were chosen on the cross-validation's
+held-out flights other than the test flights (H4, V9): those report, never select.
 """
 
 
@@ -490,8 +492,8 @@ def _json_figures(g: dict[str, Any]) -> dict[str, Any]:
 def write_crossval_protocols(reports_dir: Path, result: dict[str, Any]) -> Path:
     """reports/protocols.md, its cross-validation section: every held-out flight (the figures also into
     ``result["protocols"]``)."""
-    from trainer.displacement_report import folds_run
-    from trainer.displacement_run import TEST
+    from quadnet.trainer.displacement_report import folds_run
+    from quadnet.trainer.displacement_run import TEST
 
     rows = [r for fold in result["folds"] for r in fold["flights"] if "protocols" in r]
     tests = {f"{folder}/path_{p:02d}" for folder, p in TEST.items()}
@@ -633,8 +635,8 @@ def write_test_protocols(reports_dir: Path, tests: dict[str, dict[str, Any]], mo
 
 def test_flight_protocols(models_dir: Path, flights_dir: Path) -> dict[str, dict[str, Any]]:
     """The paper's two test flights (H4, V9) through every protocol on the default path."""
-    from trainer.displacement_run import TEST
-    from trainer.splits import flight_file
+    from quadnet.trainer.displacement_run import TEST
+    from quadnet.trainer.splits import flight_file
 
     return {
         f"{folder}_{p:02d}": run_flight_protocols(flight_file(flights_dir, folder, p), Path(models_dir))

@@ -1,6 +1,6 @@
 """What makes a run: the training settings, the window settings and the ensemble size, and the recipe
 chosen on the validation flights (reports/tuning.md) per model config. No torch here: the settings are
-read and written with the run folder (``trainer.runs``) by commands that never train."""
+read and written with the run folder (``quadnet.trainer.runs``) by commands that never train."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import argparse
 from dataclasses import dataclass, replace
 from typing import Any
 
-from runtime.core.errors import QuadnetError
-from runtime.core.labels import DISPLACEMENT, TASKS
-from trainer.samples import SampleSettings
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.labels import DISPLACEMENT, TASKS
+from quadnet.trainer.samples import SampleSettings
 
 AUGMENTS = ("rda", "mix", "single", "all")
 # The shipped models are the mean of this many members, member i validated (early-stopped) on the i-th of

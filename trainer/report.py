@@ -69,8 +69,8 @@ def write_report(
     tiny: bool,
     displacement: tuple[dict, dict] | None = None,
 ) -> Path:
-    """``displacement``: (the test flights on both paths, ``trainer.displacement_report.test_flights``;
-    the displacement run's summary)."""
+    """``displacement``: (the test flights on both paths,
+    ``quadnet.trainer.displacement_report.test_flights``; the displacement run's summary)."""
     reports_dir = Path(reports_dir)
     reports_dir.mkdir(parents=True, exist_ok=True)
     figures = plot_epochs(reports_dir, summaries) + plot_trajectories(reports_dir, trajectories)
@@ -122,7 +122,7 @@ def write_report(
     lines += ins_section(baselines["ins"])
     lines += trajectory_section(trajectories)
     if displacement is not None:
-        from trainer.displacement_report import write_test_section
+        from quadnet.trainer.displacement_report import write_test_section
 
         lines += [*write_test_section(reports_dir, displacement[0]), ""]
     lines += shipped_section(shipped)
@@ -150,7 +150,7 @@ def write_report(
         "tiny": tiny,
     }
     if displacement is not None:
-        from trainer.displacement_report import test_blob
+        from quadnet.trainer.displacement_report import test_blob
 
         blob["displacement"] = {"test_flights": test_blob(displacement[0]), "run": displacement[1]}
     (reports_dir / "paper_tables.json").write_text(json.dumps(blob, indent=1, default=str))

@@ -1,13 +1,13 @@
 """`trainer reproduce`: every experiment of the paper and its baselines, from the flight logs to the report.
 
 1. trains D1-D4 (each task) with the shipped recipe, plus D3 without the IMU-to-truth offset correction,
-   and the joint displacement model (HV, ``trainer.displacement_run``);
+   and the joint displacement model (HV, ``quadnet.trainer.displacement_run``);
 2. exports the shipped models (D3 distance, D4 distance, D4 height, HV displacement; float32 and int8)
    into ``models/``;
 3. runs the baselines on the same test epochs: the constant predictor, the model-based QDR, and the
    straight-line strapdown INS (Tables 1-2);
 4. dead-reckons each test flight with the runtime's offline runner (the live runtime's code path): the
-   scalar path (the paper's), then both paths side by side (``trainer.displacement_report``);
+   scalar path (the paper's), then both paths side by side (``quadnet.trainer.displacement_report``);
 5. writes ``reports/paper_tables.md`` (+ ``.json``) and the PNG figures.
 
 ``--only displacement`` does steps 1, 2 and 4 for the displacement model alone and puts its section into
@@ -23,11 +23,11 @@ import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from runtime.core.errors import QuadnetError
-from runtime.core.protocols import DATASET_GNSS_WINDOW_S
-from trainer.recipe import recipe
-from trainer.runs import RUNS_DIR, SUMMARY, read_summary, run_name
-from trainer.splits import EXPERIMENTS, FLIGHTS_DIR, Split, flight_file, get_experiment, split_flights
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.protocols import DATASET_GNSS_WINDOW_S
+from quadnet.trainer.recipe import recipe
+from quadnet.trainer.runs import RUNS_DIR, SUMMARY, read_summary, run_name
+from quadnet.trainer.splits import EXPERIMENTS, FLIGHTS_DIR, Split, flight_file, get_experiment, split_flights
 
 SHIPPED = (("D3", "distance"), ("D4", "distance"), ("D4", "height"))
 ABLATION = ("D3", "distance")  # the offsets matter on the horizontal flights (up to 0.69 s)
@@ -49,7 +49,7 @@ class ReproduceSettings:
 
 
 def experiment_split(settings: ReproduceSettings, exp_name: str) -> Split:
-    from trainer.samples import flight_paths
+    from quadnet.trainer.samples import flight_paths
 
     exp = get_experiment(exp_name)
     split = split_flights(sorted(flight_paths(settings.flights_dir, exp.folder)), exp.test)
@@ -59,7 +59,7 @@ def experiment_split(settings: ReproduceSettings, exp_name: str) -> Split:
 
 
 def train_all(settings: ReproduceSettings, command: str) -> dict[str, Path]:
-    from trainer.experiments import train_experiment
+    from quadnet.trainer.experiments import train_experiment
 
     cache: dict = {}
     runs: dict[str, Path] = {}
@@ -91,8 +91,8 @@ def train_all(settings: ReproduceSettings, command: str) -> dict[str, Path]:
 
 def train_displacement(settings: ReproduceSettings, command: str) -> Path:
     """The joint displacement run (``runs/HV-displacement``), reused as the scalar runs are."""
-    from trainer.displacement_run import RUN, joint_split, train_joint
-    from trainer.recipe import displacement_recipe
+    from quadnet.trainer.displacement_run import RUN, joint_split, train_joint
+    from quadnet.trainer.recipe import displacement_recipe
 
     run_dir = settings.runs_dir / RUN
     if settings.reuse_runs and (run_dir / SUMMARY).is_file():
@@ -110,8 +110,8 @@ def train_displacement(settings: ReproduceSettings, command: str) -> Path:
 
 
 def export_displacement(settings: ReproduceSettings, run_dir: Path, command: str) -> list[dict]:
-    from runtime.core.manifest import write_manifest
-    from trainer.export import export_run
+    from quadnet.runtime.core.manifest import write_manifest
+    from quadnet.trainer.export import export_run
 
     entries = export_run(run_dir, settings.models_dir, settings.flights_dir, settings.int8, command)
     write_manifest(settings.models_dir, entries)
@@ -119,8 +119,8 @@ def export_displacement(settings: ReproduceSettings, run_dir: Path, command: str
 
 
 def export_shipped(settings: ReproduceSettings, runs: dict[str, Path], command: str) -> list[dict]:
-    from runtime.core.manifest import write_manifest
-    from trainer.export import export_run
+    from quadnet.runtime.core.manifest import write_manifest
+    from quadnet.trainer.export import export_run
 
     entries = []
     for exp_name, task in SHIPPED:
@@ -133,10 +133,10 @@ def export_shipped(settings: ReproduceSettings, runs: dict[str, Path], command: 
 
 def baselines(settings: ReproduceSettings) -> dict:
     """Constant predictor and QDR per experiment and task; the strapdown INS on the straight flights."""
-    from runtime.flightlog import read_flight
-    from trainer.baselines import constant_baseline, qdr_table
-    from trainer.samples import flight_paths
-    from trainer.strapdown import ins_table
+    from quadnet.runtime.flightlog import read_flight
+    from quadnet.trainer.baselines import constant_baseline, qdr_table
+    from quadnet.trainer.samples import flight_paths
+    from quadnet.trainer.strapdown import ins_table
 
     out: dict = {"constant": {}, "qdr": {}, "ins": None}
     for exp_name in ("D3", "D4"):  # D1/D2 share the flights and test epochs of D3/D4
@@ -173,9 +173,9 @@ def baselines(settings: ReproduceSettings) -> dict:
 
 def trajectories(settings: ReproduceSettings) -> dict:
     """Dead reckoning of each test flight with the shipped models through the runtime's offline runner."""
-    from runtime.core.timebase import truth_times_s
-    from runtime.edge.runner import run_log_detailed, settings_for_log, summarize
-    from runtime.flightlog import read_flight
+    from quadnet.runtime.core.timebase import truth_times_s
+    from quadnet.runtime.edge.runner import run_log_detailed, settings_for_log, summarize
+    from quadnet.runtime.flightlog import read_flight
 
     out = {}
     for exp_name in ("D3", "D4"):
@@ -209,8 +209,8 @@ def trajectories(settings: ReproduceSettings) -> dict:
 
 
 def reproduce(settings: ReproduceSettings, command: str = "trainer reproduce") -> Path:
-    from trainer.displacement_report import test_flights
-    from trainer.report import write_report
+    from quadnet.trainer.displacement_report import test_flights
+    from quadnet.trainer.report import write_report
 
     t0 = time.perf_counter()
     timings = {}
@@ -254,7 +254,7 @@ def reproduce(settings: ReproduceSettings, command: str = "trainer reproduce") -
 
 
 def _displacement_summary(run_dir: Path) -> dict:
-    from trainer.displacement_run import read_displacement_summary
+    from quadnet.trainer.displacement_run import read_displacement_summary
 
     blob = read_displacement_summary(run_dir).to_json()
     blob.pop("history", None)
@@ -268,7 +268,7 @@ def reproduce_displacement(settings: ReproduceSettings, command: str) -> Path:
     both paths, and put the displacement section into the existing report."""
     import json
 
-    from trainer.displacement_report import splice, test_blob, test_flights, write_test_section
+    from quadnet.trainer.displacement_report import splice, test_blob, test_flights, write_test_section
 
     t0 = time.perf_counter()
     run_dir = train_displacement(settings, command)
@@ -298,7 +298,7 @@ def reproduce_protocols(settings: ReproduceSettings) -> Path:
     (reports/protocols.md, plots)."""
     import json
 
-    from trainer.displacement_report import splice, test_blob, test_flights, write_test_section
+    from quadnet.trainer.displacement_report import splice, test_blob, test_flights, write_test_section
 
     if not (Path(settings.models_dir) / "manifest.json").is_file():
         raise QuadnetError(f"no models in {settings.models_dir}: run `trainer reproduce` first")
@@ -319,8 +319,8 @@ def reproduce_protocols(settings: ReproduceSettings) -> Path:
 def write_protocols(settings: ReproduceSettings) -> dict:
     """The GNSS protocols A-D on the test flights with the shipped models (reports/protocols.md, plots);
     returns their figures."""
-    from runtime.edge.inference import load_models
-    from trainer.protocols import test_flight_protocols, without_series, write_test_protocols
+    from quadnet.runtime.edge.inference import load_models
+    from quadnet.trainer.protocols import test_flight_protocols, without_series, write_test_protocols
 
     tests = test_flight_protocols(settings.models_dir, settings.flights_dir)
     label = load_models(settings.models_dir, None).label

@@ -1,6 +1,6 @@
 """Run folders: ``runs/<experiment>-<task>[-<tag>]/`` holds ``best.pt`` (the model's state_dict) and
-``summary.json`` (a ``RunSummary``: settings, window spec, model config, split, validation and test
-figures, timings, the command). ``trainer.experiments`` writes them (``write_run``, the one writer) and
+``summary.json`` (a ``RunSummary``: settings, window spec, model config, split, validation and test figures,
+timings, the command). ``quadnet.trainer.experiments`` writes them (``write_run``, the one writer) and
 ``trainer export``, ``reproduce`` and ``crossval`` read them (``read_summary``, ``load_run``).
 
 The summary is written after the weights, so a folder with a ``summary.json`` is a finished run. Its
@@ -16,11 +16,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from runtime.core.errors import QuadnetError
-from runtime.core.windows import WindowSpec
-from trainer.recipe import TrainSettings
-from trainer.samples import SampleSettings
-from trainer.splits import Experiment, Split
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.windows import WindowSpec
+from quadnet.trainer.recipe import TrainSettings
+from quadnet.trainer.samples import SampleSettings
+from quadnet.trainer.splits import Experiment, Split
 
 RUNS_DIR = Path("runs")
 SUMMARY = "summary.json"
@@ -60,7 +60,7 @@ class RunSummary:
     experiment: Experiment  # its ``test`` is the split's
     settings: TrainSettings
     samples: SampleSettings  # window stride, offset correction and the window spec
-    model_config: dict[str, Any]  # trainer.model.ModelConfig fields
+    model_config: dict[str, Any]  # quadnet.trainer.model.ModelConfig fields
     members: int
     params: int
     split: Split
@@ -185,13 +185,13 @@ def _split(item: dict[str, Any]) -> Split:
 
 @dataclass
 class Run:
-    model: Any  # trainer.model.QuadNet or QuadNetEnsemble, in eval mode
+    model: Any  # quadnet.trainer.model.QuadNet or QuadNetEnsemble, in eval mode
     summary: RunSummary
 
 
 def run_task(run_dir: Path) -> str:
     """The task a finished run was trained for (its summary's settings), before reading it as its type:
-    a displacement run has its own summary (``trainer.displacement_run``)."""
+    a displacement run has its own summary (``quadnet.trainer.displacement_run``)."""
     path = Path(run_dir) / SUMMARY
     try:
         return str(json.loads(path.read_text())["settings"]["task"])
@@ -230,7 +230,7 @@ def load_run(run_dir: Path) -> Run:
     """The model and summary of a run folder (weights loaded with weights_only=True: no pickled code runs)."""
     import torch
 
-    from trainer.model import ModelConfig, QuadNet, QuadNetEnsemble
+    from quadnet.trainer.model import ModelConfig, QuadNet, QuadNetEnsemble
 
     run_dir = Path(run_dir)
     ckpt = run_dir / CHECKPOINT

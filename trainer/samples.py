@@ -1,9 +1,8 @@
 """Flight logs -> training windows and labels.
 
-Windows come from ``runtime.core.windows`` (the one definition of a window, shared with the live runtime) on
-the common time base (``runtime.core.timebase``). Training windows
-slide with a stride of a few samples; the windows whose start is a whole number of window lengths are
-exactly the evaluation epochs.
+Windows come from ``quadnet.runtime.core.windows`` (the one definition of a window, shared with the live
+runtime) on the common time base (``quadnet.runtime.core.timebase``). Training windows slide with a stride of
+a few samples; the windows whose start is a whole number of window lengths are exactly the evaluation epochs.
 
 Labels of a window [s, s + window_s] come from the ground truth at s - offset and s + window_s - offset,
 where offset is the flight's IMU-to-truth time offset (positive: the IMU lags the truth). With
@@ -19,11 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
-from runtime.core.flight import FlightLog
-from runtime.core.labels import DISPLACEMENT, TASKS, displacement_labels, task_labels
-from runtime.core.timebase import imu_times_s
-from runtime.core.windows import DEFAULT_WINDOW, WindowSpec, channel_values, covers
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.flight import FlightLog
+from quadnet.runtime.core.labels import DISPLACEMENT, TASKS, displacement_labels, task_labels
+from quadnet.runtime.core.timebase import imu_times_s
+from quadnet.runtime.core.windows import DEFAULT_WINDOW, WindowSpec, channel_values, covers
 
 FOLDERS = ("horizontal", "vertical", "straight")
 
@@ -97,8 +96,8 @@ class FlightWindows:
 def imu_windows_at(t_s: np.ndarray, values: np.ndarray, starts: np.ndarray, spec: WindowSpec) -> tuple:
     """Windows of one IMU at many starts: ([M, 6, T] float32, healthy [M]).
 
-    Same values as runtime.core.windows.imu_window at each start: np.interp is pointwise, so one call over all
-    grids gives the numbers of one call per grid.
+    Same values as quadnet.runtime.core.windows.imu_window at each start: np.interp is pointwise, so one call
+    over all grids gives the numbers of one call per grid.
     """
     grids = starts[:, None] + np.arange(spec.window_samples, dtype=np.float64)[None, :] / spec.sample_rate_hz
     healthy = np.array([covers(t_s, g, spec.max_gap_s) for g in grids], dtype=bool)

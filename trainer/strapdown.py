@@ -25,10 +25,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
-from runtime.core.flight import FlightLog, TruthArrays
-from runtime.core.labels import select_imus
-from runtime.core.timebase import imu_times_s, truth_times_s
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.flight import FlightLog, TruthArrays
+from quadnet.runtime.core.labels import select_imus
+from quadnet.runtime.core.timebase import imu_times_s, truth_times_s
 
 # Somigliana normal gravity at 32.8 deg N (Haifa, where the flights were made), at ~10 m above sea level.
 GRAVITY_MPS2 = 9.7955

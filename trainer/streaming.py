@@ -3,7 +3,7 @@
 A window's last column (its last grid point, interpolated from the sample that closes the epoch) reaches
 only a few columns of each convolution: with kernel 3 and the edge strides, 2 of 120, 1 of 60, 2 of 60,
 1 of 30, 2 of 30, 1 of 15 and 1 of 8. Everything else is known one sample earlier, when the runtime has
-built the first T-1 columns (``runtime.edge.lookahead``). So:
+built the first T-1 columns (``quadnet.runtime.edge.lookahead``). So:
 
 - ``prefix`` graph: ``imu_head`` [N, C, T-1] raw -> ``state_0..state_7``: for each convolution, the part
   of its affected outputs that the unaffected input columns give (bias included), and the first fully
@@ -28,8 +28,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from runtime.core.errors import QuadnetError
-from trainer.model import ModelConfig, QuadNet, QuadNetEnsemble, gaussian_mixture
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.trainer.model import ModelConfig, QuadNet, QuadNetEnsemble, gaussian_mixture
 
 Model = QuadNetEnsemble | QuadNet  # the displacement models are their subclasses
 
@@ -298,7 +298,7 @@ def close_graph(fused: FusedEnsemble, opset: int, output_name: str):
 
 def _mixture_nodes(f: FusedEnsemble, const, output_name: str) -> list:
     """The close graph's tail for a displacement model: each member's de-normalized outputs, then their
-    mixture (``trainer.model.gaussian_mixture``) as [N, 2m]."""
+    mixture (``quadnet.trainer.model.gaussian_mixture``) as [N, 2m]."""
     import numpy as np
     from onnx import helper
 

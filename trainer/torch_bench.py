@@ -1,6 +1,7 @@
 """onnxruntime vs torch eager of the same model, per window, in one process (for ``runtime bench``).
 
-    python -m trainer.torch_bench MODEL.onnx:WINDOWS.npy ... [--calls N] [--budget-s S] [--out RESULT.json]
+    python -m quadnet.trainer.torch_bench MODEL.onnx:WINDOWS.npy ... [--calls N] [--budget-s S] [--out
+    RESULT.json]
 
 The torch model is the trainer's own class, built from the model's manifest entry: its ``config`` and
 ``split.members`` give ``QuadNetEnsemble(get_config(config), members)`` (a ``QuadNet`` for one member),
@@ -12,7 +13,7 @@ call interleaved with the runtime's onnxruntime session (one intra-op thread) on
 ratio reported is torch's better setting against onnxruntime (the conservative figure).
 
 torch is imported inside the functions only: ``runtime bench`` imports this module to name it and runs it
-as a child process (``python -m trainer.torch_bench``), so the bench's own process never loads torch.
+as a child process (``python -m quadnet.trainer.torch_bench``), so the bench's own process never loads torch.
 """
 
 from __future__ import annotations
@@ -27,10 +28,10 @@ from typing import Any
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
-from runtime.core.manifest import RTOL, ModelEntry, max_relative_error, read_manifest
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.manifest import RTOL, ModelEntry, max_relative_error, read_manifest
 
-_FIX = "a model exported by `trainer export` from trainer.model"
+_FIX = "a model exported by `trainer export` from quadnet.trainer.model"
 # QuadNet.normalized computes (x - input_mean[:, None]) / input_std[:, None]: the TorchScript exporter folds
 # each indexed buffer into an unnamed [C, 1] constant ("onnx::Sub_227"), the operand of the one Sub (Div)
 # node it names after the buffer's module ("/members.0/Sub"; "/Sub" for a lone QuadNet). Every other
@@ -70,7 +71,7 @@ def torch_model(entry: ModelEntry) -> Any:
     import onnx
     import torch
 
-    from trainer.model import QuadNet, QuadNetEnsemble, get_config
+    from quadnet.trainer.model import QuadNet, QuadNetEnsemble, get_config
 
     if not entry.config:
         raise QuadnetError(f"{entry.name}: the manifest entry names no model config; re-export it")
@@ -91,7 +92,7 @@ def torch_model(entry: ModelEntry) -> Any:
 def compare(onnx_path: Path, x: np.ndarray, calls: int, budget_s: float = 20.0) -> dict:
     import torch
 
-    from runtime.edge.inference import OnnxModel
+    from quadnet.runtime.edge.inference import OnnxModel
 
     entry = next((e for e in read_manifest(onnx_path.parent) if e.model.file == onnx_path.name), None)
     if entry is None:
@@ -138,7 +139,7 @@ def compare(onnx_path: Path, x: np.ndarray, calls: int, budget_s: float = 20.0) 
     best = min((base["torch"] / base["onnxruntime"], default_threads), (one["torch"] / one["onnxruntime"], 1))
     return {
         "model": onnx_path.name,
-        "built_from": f"trainer.model, config {entry.config!r}, {net.__class__.__name__}",
+        "built_from": f"quadnet.trainer.model, config {entry.config!r}, {net.__class__.__name__}",
         "windows": len(x),
         "calls": calls,
         "torch_version": torch.__version__,
@@ -161,7 +162,7 @@ def compare(onnx_path: Path, x: np.ndarray, calls: int, budget_s: float = 20.0) 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m trainer.torch_bench", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m quadnet.trainer.torch_bench", description=__doc__)
     parser.add_argument(
         "pairs", nargs="+", metavar="MODEL.onnx:WINDOWS.npy", help="a model and its float32 [N, 6, T] windows"
     )

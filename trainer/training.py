@@ -21,10 +21,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from runtime.core.errors import QuadnetError
-from trainer.model import QuadNet, build_model, get_config
-from trainer.recipe import TrainSettings
-from trainer.samples import FlightWindows
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.trainer.model import QuadNet, build_model, get_config
+from quadnet.trainer.recipe import TrainSettings
+from quadnet.trainer.samples import FlightWindows
 
 
 @dataclass
@@ -188,7 +188,7 @@ def train(
     progress: bool = True,
 ) -> TrainResult:
     """Train with early stopping on ``val_flights``; the returned model holds the best epoch's weights
-    (``trainer.runs.write_run`` keeps them)."""
+    (``quadnet.trainer.runs.write_run`` keeps them)."""
     t_start = time.perf_counter()
     gen = seed_everything(settings.seed, settings.threads)
     train_fl = restrict(train_flights, settings.imu_ids)

@@ -20,12 +20,12 @@ from typing import Any
 
 import numpy as np
 
-from proto.quadnet.v1.messages_pb2 import ImuSample, Quaternion, Vector3
-from runtime.core.errors import QuadnetError
-from runtime.core.timebase import WRAP_US, unwrap_us
-from runtime.core.topics import imu_topic
-from runtime.flightlog import FLIGHT_METADATA, FlightLogWriter, encode_metadata
-from trainer.csvtable import Table, csv_cells, increasing, parse_table, read_text_lines
+from quadnet.contract.messages_pb2 import ImuSample, Quaternion, Vector3
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.timebase import WRAP_US, unwrap_us
+from quadnet.runtime.core.topics import imu_topic
+from quadnet.runtime.flightlog import FLIGHT_METADATA, FlightLogWriter, encode_metadata
+from quadnet.trainer.csvtable import Table, csv_cells, increasing, parse_table, read_text_lines
 
 TIME_COLUMN = "SampleTimeFine"
 COUNTER_COLUMN = "PacketCounter"

@@ -3,7 +3,7 @@
     command           the CLI and the order of the parts
     plan              the flights and how long each part runs (full, ``--quick``)
     inference_timing  onnxruntime float32 / int8 / streaming per window; torch vs onnxruntime (a child
-                      process: trainer.torch_bench)
+                      process: quadnet.trainer.torch_bench)
     accuracy          int8 vs float32 accuracy on the test flights (offline runner)
     processes         child processes pinned to the bench's CPUs; CPU time and memory from /proc
     scenario          replay publishers -> one runtime -> the subscriber, and the figures of one run
@@ -11,6 +11,7 @@
     fleet_search      the largest fleet one runtime holds
     report            targets, the table, bench.json
 
-The service (runtime.edge, runtime.core) never imports this package (a test checks); runtime.cli imports
-only ``command`` to register the subcommand, and ``command`` loads the rest when the bench runs.
+The service (quadnet.runtime.edge, quadnet.runtime.core) never imports this package (a test checks);
+quadnet.runtime.cli imports only ``command`` to register the subcommand, and ``command`` loads the rest when
+the bench runs.
 """

@@ -6,12 +6,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-from runtime.bench.plan import TEST_FLIGHTS, flight_name
-from runtime.core.errors import QuadnetError
+from quadnet.runtime.bench.plan import TEST_FLIGHTS, flight_name
+from quadnet.runtime.core.errors import QuadnetError
 
 
 def int8_accuracy(models_dir: Path, say: Callable[[str], None]) -> dict:
-    from runtime.edge.runner import run_log_detailed, summarize
+    from quadnet.runtime.edge.runner import run_log_detailed, summarize
 
     out: dict = {}
     for trajectory, flight in TEST_FLIGHTS.items():

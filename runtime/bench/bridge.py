@@ -1,9 +1,10 @@
-"""``runtime bench``'s bridge figures: four emulated DOTs (``runtime.bridge.emulation``) streaming a flight at
-60 Hz in real time, measured twice in this process:
+"""``runtime bench``'s bridge figures: four emulated DOTs (``quadnet.runtime.bridge.emulation``) streaming a
+flight at 60 Hz in real time, measured twice in this process:
 
 1. the emulation alone: the fakes, the emulated link and bleak clients that only decode each notification
    (CPU per notification; link latency = a notification's callback minus its sample's due time);
-2. the bridge: the same fakes into ``runtime.bridge.bridge.Bridge`` publishing on Zenoh to a subscriber in
+2. the bridge: the same fakes into ``quadnet.runtime.bridge.bridge.Bridge`` publishing on Zenoh to a
+subscriber in
    a child process: CPU per notification, CPU per sensor at 60 Hz, and the latency from a notification's
    arrival (its callback) to the return of its Zenoh put, p50/p99.
 
@@ -22,15 +23,15 @@ from typing import Any
 
 import numpy as np
 
-from runtime.core.shipped import flights_dir
+from quadnet.runtime.core.shipped import flights_dir
 
 FLIGHT = flights_dir() / "horizontal" / "path_04.mcap"
 DRONE = "bench-bridge"
 SUBSCRIBER = """
 import sys, time, zenoh
-from proto.quadnet.v1.messages_pb2 import ImuBatch
-from runtime.edge.settings import ZenohSettings
-from runtime.edge.transport import encoding_of, open_session, plan_session
+from quadnet.contract.messages_pb2 import ImuBatch
+from quadnet.runtime.edge.settings import ZenohSettings
+from quadnet.runtime.edge.transport import encoding_of, open_session, plan_session
 count = [0]
 BATCH = encoding_of(ImuBatch)
 def got(sample):  # samples: a batch's, or one a message
@@ -56,7 +57,7 @@ def bridge_figures(quick: bool = False, flight: Path = FLIGHT) -> dict[str, Any]
 
 
 async def _world(flight: Path, seconds: float):
-    from runtime.bridge.emulation.world import MACS, FakeSpec, World, rows_from_log
+    from quadnet.runtime.bridge.emulation.world import MACS, FakeSpec, World, rows_from_log
 
     rows = rows_from_log(flight, every=2, seconds=seconds + 3.0)
     return await World.create([FakeSpec(MACS[k - 1], rows[k], synced=True) for k in sorted(rows)], speed=1.0)
@@ -65,7 +66,7 @@ async def _world(flight: Path, seconds: float):
 async def _emulation_alone(flight: Path, seconds: float) -> dict[str, Any]:
     from bleak import BleakClient
 
-    from runtime.bridge import protocol as P
+    from quadnet.runtime.bridge import protocol as P
 
     world = await _world(flight, seconds)
     kwargs = world.backend().client_kwargs
@@ -103,12 +104,12 @@ async def _emulation_alone(flight: Path, seconds: float) -> dict[str, Any]:
 
 
 async def _bridge(flight: Path, seconds: float, endpoint: str) -> dict[str, Any]:
-    from runtime.bridge.bridge import Bridge
-    from runtime.bridge.emulation.world import MACS
-    from runtime.bridge.output import Publishers
-    from runtime.bridge.settings import BridgeSettings, SensorSpec
-    from runtime.edge.settings import ZenohSettings
-    from runtime.edge.transport import open_session, plan_session
+    from quadnet.runtime.bridge.bridge import Bridge
+    from quadnet.runtime.bridge.emulation.world import MACS
+    from quadnet.runtime.bridge.output import Publishers
+    from quadnet.runtime.bridge.settings import BridgeSettings, SensorSpec
+    from quadnet.runtime.edge.settings import ZenohSettings
+    from quadnet.runtime.edge.transport import open_session, plan_session
 
     world = await _world(flight, seconds)
     settings = BridgeSettings(drone_id=DRONE, sensors=tuple(SensorSpec(k, MACS[k - 1]) for k in range(1, 5)))
@@ -154,7 +155,7 @@ def _percentiles(values_us: np.ndarray) -> dict[str, float]:
 
 
 async def _measure(flight: Path, seconds: float) -> dict[str, Any]:
-    from runtime.edge.transport import free_port
+    from quadnet.runtime.edge.transport import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     child = subprocess.Popen(

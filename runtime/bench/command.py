@@ -1,15 +1,14 @@
 """``runtime bench``: latency, CPU, memory, inference and fleet figures on this machine, side by side.
 
-Everything runs pinned to CPUs 0-1 (this process and every process it starts): replay publishers ->
-one runtime process (``--drone '*'``) -> an independent subscriber process
-(``runtime.bench.subscriber``), over loopback Zenoh (``runtime.bench.scenario``); the runtime's counters
-and latency stages are read from its diagnostics record (``--diagnostics``). The figures, in the order
-measured:
+Everything runs pinned to CPUs 0-1 (this process and every process it starts): replay publishers -> one
+runtime process (``--drone '*'``) -> an independent subscriber process (``quadnet.runtime.bench.subscriber``),
+over loopback Zenoh (``quadnet.runtime.bench.scenario``); the runtime's counters and latency stages are read
+from its diagnostics record (``--diagnostics``). The figures, in the order measured:
 
 - inference per window (batch 1, as the runtime calls it): onnxruntime float32 vs int8 vs the streaming
-  pair of every model, interleaved call by call on the test flights' real RDA windows; onnxruntime vs
-  torch eager of the same model (trainer.model's class with the ONNX file's weights, in a child process,
-  ``trainer.torch_bench``, so that this process never imports torch; skipped with a line when torch is
+  pair of every model, interleaved call by call on the test flights' real RDA windows; onnxruntime vs torch
+  eager of the same model (quadnet.trainer.model's class with the ONNX file's weights, in a child process,
+  ``quadnet.trainer.torch_bench``, so that this process never imports torch; skipped with a line when torch is
   not installed);
 - int8 accuracy: per-epoch RMSE of int8 next to float32 on the test flights (offline runner);
 - one drone at real time: path_04 looped (clocks continued): end-to-end latency p50/p90/p99/max,
@@ -39,7 +38,7 @@ from dataclasses import replace
 from datetime import UTC, datetime
 from pathlib import Path
 
-from runtime.core.errors import QuadnetError
+from quadnet.runtime.core.errors import QuadnetError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -145,16 +144,16 @@ def _commit_of(path: Path) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    # Here, not at the top: runtime.cli imports this module in every runtime process to register the
+    # Here, not at the top: quadnet.runtime.cli imports this module in every runtime process to register the
     # subcommand, and the bench's parts load only when the bench runs.
-    from runtime.bench import accuracy, inference_timing, navigation_timing, report
-    from runtime.bench.bridge import bridge_figures
-    from runtime.bench.fleet_search import fleet_search
-    from runtime.bench.plan import QUICK, REALTIME_FLIGHT, TEST_FLIGHTS, Plan
-    from runtime.bench.processes import pin
-    from runtime.bench.scenario import Scenario, run_scenario, scenario
-    from runtime.core import shipped
-    from runtime.core.manifest import read_manifest
+    from quadnet.runtime.bench import accuracy, inference_timing, navigation_timing, report
+    from quadnet.runtime.bench.bridge import bridge_figures
+    from quadnet.runtime.bench.fleet_search import fleet_search
+    from quadnet.runtime.bench.plan import QUICK, REALTIME_FLIGHT, TEST_FLIGHTS, Plan
+    from quadnet.runtime.bench.processes import pin
+    from quadnet.runtime.bench.scenario import Scenario, run_scenario, scenario
+    from quadnet.runtime.core import shipped
+    from quadnet.runtime.core.manifest import read_manifest
 
     overrides = {
         "fleet_start": args.fleet_start,
@@ -178,9 +177,7 @@ def run(args: argparse.Namespace) -> int:
             raise QuadnetError(f"--nice {args.nice}: not permitted (a negative niceness needs root)") from exc
     for path in (REALTIME_FLIGHT, *TEST_FLIGHTS.values()):
         if not path.is_file():
-            raise QuadnetError(
-                f"{path} is missing: run `trainer import-dataset` first"
-            )
+            raise QuadnetError(f"{path} is missing: run `trainer import-dataset` first")
     args.models = args.models or shipped.models_dir()
     entries = read_manifest(args.models)  # a bad models directory fails here, before any process starts
     baseline = _baseline(args.baseline)

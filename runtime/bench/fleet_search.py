@@ -9,8 +9,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from runtime.bench.plan import FLIGHTS, TARGETS, Plan, flight_name
-from runtime.bench.scenario import ScenarioResult, run_scenario, scenario
+from quadnet.runtime.bench.plan import FLIGHTS, TARGETS, Plan, flight_name
+from quadnet.runtime.bench.scenario import ScenarioResult, run_scenario, scenario
 
 LADDER = (1, 2, 3, 5, 10, 25, 50, 75, 100, 125, 150, 200, 250, 300, 400, 500)
 P99_MS = TARGETS["fleet_p99_ms"]

@@ -1,5 +1,5 @@
-"""The hostile loads of ``runtime bench`` and ``python -m runtime.bench.memory``:
-``python -m runtime.bench.flood --connect ENDPOINT ...``.
+"""The hostile loads of ``runtime bench`` and ``python -m quadnet.runtime.bench.memory``:
+``python -m quadnet.runtime.bench.flood --connect ENDPOINT ...``.
 
 Default (the bench's): from ``--start-at`` on, for ``--duration-s``: one valid-looking ImuSample from each of
 ``--foreign-drones`` drone ids (new ids a runtime must not let grow its state), then a steady
@@ -21,10 +21,10 @@ from collections.abc import Sequence
 
 import zenoh
 
-from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuSample, Vector3
-from runtime.core.topics import key
-from runtime.edge.arguments import zenoh_options, zenoh_settings
-from runtime.edge.transport import open_session, plan_session
+from quadnet.contract.messages_pb2 import GroundTruth, ImuSample, Vector3
+from quadnet.runtime.core.topics import key
+from quadnet.runtime.edge.arguments import zenoh_options, zenoh_settings
+from quadnet.runtime.edge.transport import open_session, plan_session
 
 
 def _padding(total_bytes: int, payload: bytes) -> bytes:
@@ -74,7 +74,7 @@ def truth_flood(session: zenoh.Session, victim: str, fixes: int) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m runtime.bench.flood", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m quadnet.runtime.bench.flood", description=__doc__)
     parser.add_argument("--foreign-drones", type=int, default=10_000)
     parser.add_argument("--malformed-per-s", type=float, default=2000.0)
     parser.add_argument("--duration-s", type=float, default=30.0)

@@ -1,7 +1,7 @@
-"""Inference per window, batch 1 as the runtime calls it, on the test flights' real RDA windows:
-onnxruntime float32 vs int8 vs the streaming pair's prefix and close graphs, interleaved call by call in
-this process; onnxruntime vs torch eager of the same model in a child process (``trainer.torch_bench``),
-so that this process never imports torch."""
+"""Inference per window, batch 1 as the runtime calls it, on the test flights' real RDA windows: onnxruntime
+float32 vs int8 vs the streaming pair's prefix and close graphs, interleaved call by call in this process;
+onnxruntime vs torch eager of the same model in a child process (``quadnet.trainer.torch_bench``), so that
+this process never imports torch."""
 
 from __future__ import annotations
 
@@ -15,12 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.bench.plan import TEST_FLIGHTS, Plan, flight_name
-from runtime.core.errors import QuadnetError
-from runtime.core.flight import FlightLog
-from runtime.core.windows import WindowSpec, epoch_windows, model_rows, to_model_input
-from runtime.flightlog import read_flight
-from trainer import torch_bench  # to name the child's module: imports no torch (a test checks)
+from quadnet.runtime.bench.plan import TEST_FLIGHTS, Plan, flight_name
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.flight import FlightLog
+from quadnet.runtime.core.windows import WindowSpec, epoch_windows, model_rows, to_model_input
+from quadnet.runtime.flightlog import read_flight
+from quadnet.trainer import torch_bench  # to name the child's module: imports no torch (a test checks)
 
 NO_TORCH = (
     "skipped: torch (or onnx) is not installed here (the dev install, `pip install -e '.[dev]'`, has it)"
@@ -73,13 +73,13 @@ def streaming_calls(stream: object, x: np.ndarray) -> dict[str, Callable[[np.nda
 
 
 def inference(models_dir: Path, plan: Plan, work: Path, say: Callable[[str], None]) -> dict:
-    from runtime.edge.inference import load_models
+    from quadnet.runtime.edge.inference import load_models
 
     out: dict = {"batch": 1, "onnxruntime_threads": 1, "models": {}}
     torch_jobs: list[tuple[str, Path, np.ndarray]] = []
     for trajectory, flight in TEST_FLIGHTS.items():
         # The scalar path's models, as before the displacement model became the default (the torch
-        # comparison, trainer.torch_bench, rebuilds QuadNet ensembles only).
+        # comparison, quadnet.trainer.torch_bench, rebuilds QuadNet ensembles only).
         f32 = load_models(models_dir, trajectory, "float32", model="distance")
         try:
             i8 = load_models(models_dir, trajectory, "int8", model="distance")
@@ -126,7 +126,7 @@ def inference(models_dir: Path, plan: Plan, work: Path, say: Callable[[str], Non
 
 
 def torch_vs_onnxruntime(jobs: list[tuple[Path, np.ndarray]], plan: Plan, work: Path) -> dict:
-    """``trainer.torch_bench`` on each (model file, windows) in one child process: its result by model
+    """``quadnet.trainer.torch_bench`` on each (model file, windows) in one child process: its result by model
     file name, or ``{"*": {"skipped": why}}``."""
     if importlib.util.find_spec("torch") is None or importlib.util.find_spec("onnx") is None:
         return {"*": {"skipped": NO_TORCH}}

@@ -1,9 +1,10 @@
-"""The runtime's memory under floods: ``python -m runtime.bench.memory [--quick] [--only NAME] [--out FILE]``.
+"""The runtime's memory under floods: ``python -m quadnet.runtime.bench.memory [--quick] [--only NAME] [--out
+FILE]``.
 
-Each scenario starts a runtime process (``--drone '*'`` on loopback), waits for its ready line, runs the
-flood publishers (``runtime.bench.flood``, processes of their own), then stops the runtime and reads its
-peak RSS (the kernel's ``VmHWM``: the high-water mark, nothing sampled and missed) and its diagnostics.
-The README's memory bound is the largest peak printed here.
+Each scenario starts a runtime process (``--drone '*'`` on loopback), waits for its ready line, runs the flood
+publishers (``quadnet.runtime.bench.flood``, processes of their own), then stops the runtime and reads its
+peak RSS (the kernel's ``VmHWM``: the high-water mark, nothing sampled and missed) and its diagnostics. The
+README's memory bound is the largest peak printed here.
 """
 
 from __future__ import annotations
@@ -19,8 +20,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from runtime.edge.diagnostics import read_record
-from runtime.edge.zenoh_config import free_port
+from quadnet.runtime.edge.diagnostics import read_record
+from quadnet.runtime.edge.zenoh_config import free_port
 
 
 @dataclass(frozen=True)
@@ -94,7 +95,7 @@ def run_scenario(sc: Scenario, models: Path, workdir: Path) -> dict:
     diag = workdir / f"{sc.name}.json"
     rt_args = ["--models", str(models), "--drone", "*", "--quiet", "--listen", endpoint, "--diagnostics"]
     rt = subprocess.Popen(
-        [sys.executable, "-m", "runtime.cli", *rt_args, str(diag), *sc.runtime_args],
+        [sys.executable, "-m", "quadnet.runtime.cli", *rt_args, str(diag), *sc.runtime_args],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
@@ -107,7 +108,7 @@ def run_scenario(sc: Scenario, models: Path, workdir: Path) -> dict:
         raise SystemExit(f"memory: the runtime did not start: {rt.wait()}")
     floods = [
         subprocess.Popen(
-            [sys.executable, "-m", "runtime.bench.flood", *args, "--connect", endpoint],
+            [sys.executable, "-m", "quadnet.runtime.bench.flood", *args, "--connect", endpoint],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
@@ -143,7 +144,7 @@ def run_scenario(sc: Scenario, models: Path, workdir: Path) -> dict:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m runtime.bench.memory", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m quadnet.runtime.bench.memory", description=__doc__)
     parser.add_argument("--models", type=Path, default=Path("models"))
     parser.add_argument("--quick", action="store_true", help="3 s floods instead of 20 s")
     parser.add_argument("--only", action="append", metavar="NAME", help="run only these scenarios")

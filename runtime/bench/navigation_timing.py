@@ -1,10 +1,10 @@
-"""The navigation filter's cost per epoch, offline (``runtime.edge.navigation``): the test flight once through
-the offline runner's tracker and models (``runtime.edge.runner.capture_log``), then, per GNSS plan, the same
-inputs into fresh filters, timed (best of several runs): the filter alone (its epoch step with the epoch's
-fixes) and the navigator's whole epoch (heading, the model's motion, the filter, the estimate) as the
-runtime's ``heading_position`` latency stage holds it.
+"""The navigation filter's cost per epoch, offline (``quadnet.runtime.edge.navigation``): the test flight once
+through the offline runner's tracker and models (``quadnet.runtime.edge.runner.capture_log``), then, per GNSS
+plan, the same inputs into fresh filters, timed (best of several runs): the filter alone (its epoch step with
+the epoch's fixes) and the navigator's whole epoch (heading, the model's motion, the filter, the estimate) as
+the runtime's ``heading_position`` latency stage holds it.
 
-    python -m runtime.bench.navigation_timing [--models models/]     (also part of ``runtime bench``)
+    python -m quadnet.runtime.bench.navigation_timing [--models models/]     (also part of ``runtime bench``)
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from runtime.bench.plan import REALTIME_FLIGHT, flight_name
-from runtime.core.protocols import FixSchedule, GnssPlan, protocol_plan
+from quadnet.runtime.bench.plan import REALTIME_FLIGHT, flight_name
+from quadnet.runtime.core.protocols import FixSchedule, GnssPlan, protocol_plan
 
 REPEATS = 7
 
@@ -29,10 +29,10 @@ def _plans(duration_s: float) -> dict[str, GnssPlan]:
 
 
 def navigation(models_dir: Path, say: Callable[[str], None] = print, flight: Path = REALTIME_FLIGHT) -> dict:
-    from runtime.edge.diagnostics import Counters
-    from runtime.edge.navigation.navigator import Navigator
-    from runtime.edge.navigation.state import NavigationFilter
-    from runtime.edge.runner import capture_log
+    from quadnet.runtime.edge.diagnostics import Counters
+    from quadnet.runtime.edge.navigation.navigator import Navigator
+    from quadnet.runtime.edge.navigation.state import NavigationFilter
+    from quadnet.runtime.edge.runner import capture_log
 
     capture = capture_log(flight, models_dir, "rda")
     assert capture.models is not None

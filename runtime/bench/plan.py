@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from runtime.core.shipped import flights_dir
+from quadnet.runtime.core.shipped import flights_dir
 
 FLIGHTS = flights_dir()  # data/flights in a checkout; the wheel ships the two flights below
 REALTIME_FLIGHT = FLIGHTS / "horizontal" / "path_04.mcap"
@@ -56,7 +56,8 @@ class Plan:
     fleet_s: float = 60.0
     fleet_stagger_s: float = 1.0
     fleet_steps: int = 3  # per search (one per input kind and code)
-    # One drone at real time beside a hostile load (runtime.bench.flood): its latency, the runtime's RSS.
+    # One drone at real time beside a hostile load (quadnet.runtime.bench.flood): its latency, the runtime's
+    # RSS.
     hostile_s: float = 60.0
     hostile_foreign_drones: int = 10_000
     hostile_malformed_per_s: float = 2000.0

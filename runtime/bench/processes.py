@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from runtime.core.errors import QuadnetError
+from quadnet.runtime.core.errors import QuadnetError
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 

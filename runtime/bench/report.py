@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.bench.bridge import format_line
-from runtime.bench.plan import TARGETS
+from quadnet.runtime.bench.bridge import format_line
+from quadnet.runtime.bench.plan import TARGETS
 
 
 def machine(cpus: tuple[int, ...]) -> dict:
@@ -133,7 +133,7 @@ def _runs_table(report: dict) -> list[str]:
         "  (single: one ImuSample per message, else ImuBatch; baseline: the --baseline checkout's runtime; "
         "CPU/drone: runtime CPU seconds per flight second per drone, % of one core; whole: "
         "--no-streaming, the whole models at each close; hostile: beside a flood of foreign drone ids and "
-        "malformed payloads, runtime.bench.flood)"
+        "malformed payloads, quadnet.runtime.bench.flood)"
     )
     lines.append("")
     lines.append("where one drone's latency goes at real time (p50 of each stage, ms):")

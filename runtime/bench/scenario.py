@@ -1,12 +1,12 @@
 """One benchmark scenario: replay processes -> one runtime process -> the subscriber process, over
-loopback Zenoh, every process pinned to the bench's CPUs (``runtime.bench.processes``).
+loopback Zenoh, every process pinned to the bench's CPUs (``quadnet.runtime.bench.processes``).
 
     replay (N drones over P processes, each a flight looped for duration_s, started in step on the wall
     clock and spread over stagger_s) --> runtime --drone '*' --> subscriber (receive time - window_end_ns)
 
 The runtime's CPU is counted from the flight start to the last estimate; its counters, drops and latency
 stages come from the diagnostics record it writes at exit (``runtime --diagnostics``,
-``runtime.edge.diagnostics``); the publishers' sent counts are compared with what it handled, and the
+``quadnet.runtime.edge.diagnostics``); the publishers' sent counts are compared with what it handled, and the
 publishers report how far they fell behind their schedule, so that a run whose publishers could not offer
 the load is not taken for one the runtime held.
 """
@@ -22,11 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.bench.plan import Plan, flight_name
-from runtime.bench.processes import Child, machine_busy_s, own_cpu_s, proc_cpu_s, proc_peak_rss_mb
-from runtime.core.errors import QuadnetError
-from runtime.edge.diagnostics import read_record
-from runtime.edge.transport import LOOPBACK, free_port
+from quadnet.runtime.bench.plan import Plan, flight_name
+from quadnet.runtime.bench.processes import Child, machine_busy_s, own_cpu_s, proc_cpu_s, proc_peak_rss_mb
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.edge.diagnostics import read_record
+from quadnet.runtime.edge.transport import LOOPBACK, free_port
 
 # The replay's last line: how many messages it sent and how far behind its schedule it fell at worst.
 REPLAY_DONE = r"replay: [^:]+: (\d+) messages .*at worst ([\d.]+) ms behind"
@@ -48,7 +48,7 @@ class Scenario:
     streaming: bool = True  # False: the runtime runs with --no-streaming (the whole models at the close)
     start_margin_s: float = 3.0  # for the publishers to come up before the common start
     drain_idle_s: float = 1.0  # after the publishers end: no new estimate for this long = all in
-    # Hostile load beside the drones (runtime.bench.flood): (foreign drone ids, malformed payloads per
+    # Hostile load beside the drones (quadnet.runtime.bench.flood): (foreign drone ids, malformed payloads per
     # second), from 2 s after the flight start to its end; None: none.
     flood: tuple[int, float] | None = None
     # The publishers' input kind: False, ImuBatch messages (the replay's default); True, one ImuSample each.
@@ -118,8 +118,8 @@ class ScenarioResult:
     other_load_cores: float  # CPU the machine spent outside this scenario's processes, in cores
     # the record's counters with its totals (drones, received, behind_batches)
     runtime_counters: dict[str, int] = field(default_factory=dict)
-    # p50 of each stage inside the runtime (runtime.edge.diagnostics.STAGES), ms; the subscriber's hop is
-    # the rest.
+    # p50 of each stage inside the runtime (quadnet.runtime.edge.diagnostics.STAGES), ms; the subscriber's hop
+    # is the rest.
     stages_ms: dict[str, float] = field(default_factory=dict)
     # the runtime's own latency, last sample's publish -> its estimate handed to Zenoh (the record's)
     runtime_latency_ms: dict[str, float] = field(default_factory=dict)
@@ -159,7 +159,7 @@ _MAX_DRONES = 128  # the runtime's default --max-drones: a larger fleet raises i
 
 def _runtime_args(s: Scenario, endpoint: str, diagnostics: Path) -> list[str]:
     return [
-        "runtime.cli",
+        "quadnet.runtime.cli",
         *("--models", str(s.models_dir.resolve()), "--mode", s.mode, "--trajectory", s.trajectory),
         *("--drone", "*", "--quiet", "--listen", endpoint, "--diagnostics", str(diagnostics)),
         *(["--max-drones", str(s.drones)] if s.drones > _MAX_DRONES else []),
@@ -172,7 +172,7 @@ def _replay_args(s: Scenario, p: int, publishers: int, start_at: float, endpoint
     """Publisher ``p`` of ``publishers``: every publishers-th drone, its share of the stagger."""
     ids = [arg for j in range(p, s.drones, publishers) for arg in ("--drone", f"d{j:03d}")]
     return [
-        *("runtime.cli", "replay", str(s.flights[p % len(s.flights)]), *ids),
+        *("quadnet.runtime.cli", "replay", str(s.flights[p % len(s.flights)]), *ids),
         *("--speed", str(s.speed), "--duration-s", str(s.duration_s)),
         *("--start-at", f"{start_at + s.stagger_s * p / s.drones:.6f}"),
         *("--stagger-s", f"{s.stagger_s * publishers / s.drones:.9f}"),
@@ -199,7 +199,7 @@ def run_scenario(s: Scenario, workdir: Path, cpus: tuple[int, ...]) -> ScenarioR
         arrivals_path = workdir / f"{s.name}-subscriber.json"
         subscriber = Child(
             f"{s.name}-subscriber",
-            ["runtime.bench.subscriber", "--out", str(arrivals_path), "--connect", endpoint],
+            ["quadnet.runtime.bench.subscriber", "--out", str(arrivals_path), "--connect", endpoint],
             workdir,
             cpus,
         )
@@ -215,7 +215,13 @@ def run_scenario(s: Scenario, workdir: Path, cpus: tuple[int, ...]) -> ScenarioR
         if s.flood is not None:
             foreign, rate = s.flood
             flood_args = [
-                *("runtime.bench.flood", "--foreign-drones", str(foreign), "--malformed-per-s", str(rate)),
+                *(
+                    "quadnet.runtime.bench.flood",
+                    "--foreign-drones",
+                    str(foreign),
+                    "--malformed-per-s",
+                    str(rate),
+                ),
                 *(
                     "--duration-s",
                     str(max(1.0, s.duration_s / s.speed - 2.0)),

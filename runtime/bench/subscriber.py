@@ -1,5 +1,5 @@
 """The benchmark's independent subscriber:
-``python -m runtime.bench.subscriber --connect ENDPOINT --out FILE.json``.
+``python -m quadnet.runtime.bench.subscriber --connect ENDPOINT --out FILE.json``.
 
 Subscribes ``quadnet/*/position`` in its own process and records, for every estimate, its receive time
 (``time.time_ns()``, the same clock the replays stamp ``timestamp_ns`` with) minus its ``window_end_ns``:
@@ -21,12 +21,12 @@ from pathlib import Path
 import zenoh
 from google.protobuf.message import DecodeError
 
-from proto.quadnet.v1.messages_pb2 import PositionEstimate
-from runtime.core.errors import QuadnetError
-from runtime.core.topics import POSITION_TOPIC, key
-from runtime.edge.arguments import zenoh_options, zenoh_settings
-from runtime.edge.process import stop_on_signals
-from runtime.edge.transport import open_session, plan_session
+from quadnet.contract.messages_pb2 import PositionEstimate
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.topics import POSITION_TOPIC, key
+from quadnet.runtime.edge.arguments import zenoh_options, zenoh_settings
+from quadnet.runtime.edge.process import stop_on_signals
+from quadnet.runtime.edge.transport import open_session, plan_session
 
 
 class EstimateArrivals:
@@ -73,7 +73,7 @@ class EstimateArrivals:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m runtime.bench.subscriber", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m quadnet.runtime.bench.subscriber", description=__doc__)
     parser.add_argument("--out", type=Path, required=True, metavar="FILE.json")
     parser.add_argument("--drone", default="*", help="drone id or '*' (default)")
     zenoh_options(parser)

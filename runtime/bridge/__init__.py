@@ -10,6 +10,6 @@ One module per stage, each importable without bleak except ``sensor``, ``bridge`
 - ``bridge``: the sensors' lifecycle (connect, sync, stream, reconnect, stop);
 - ``command``: the ``runtime bridge`` subcommand.
 
-``runtime.bridge.emulation`` is the test and benchmark harness (fake DOTs on an emulated radio, bumble):
-nothing above imports it unless ``--emulate`` asks for it.
+``quadnet.runtime.bridge.emulation`` is the test and benchmark harness (fake DOTs on an emulated radio,
+bumble): nothing above imports it unless ``--emulate`` asks for it.
 """

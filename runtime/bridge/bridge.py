@@ -2,7 +2,7 @@
 
     connect each sensor (one at a time), set rate and filter, read its sync state -> synchronise them
     (``--sync``: XD0506P 5.3.5) -> start each measurement (``--heading-reset`` after) -> stream: each
-    notification decoded, put on the common time base (``runtime.bridge.timebase``) and published at
+    notification decoded, put on the common time base (``quadnet.runtime.bridge.timebase``) and published at
     once -> per sensor, a supervisor that reconnects it in the background when its link is lost or it
     has been silent for ``silence_s`` (the others go on) -> a status message every ``status_period_s`` ->
     on stop (SIGINT/SIGTERM): every measurement stopped, every sensor disconnected, a last status.
@@ -23,16 +23,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from proto.quadnet.v1.messages_pb2 import BridgeSensorStatus, BridgeStatus, ImuSample
-from runtime.bridge import protocol as P
-from runtime.bridge.output import BRIDGE_STATUS_TOPIC, BridgeRecorder, Publishers, flight_metadata
-from runtime.bridge.sensor import LINK_ERRORS, BleBackend, DotSession
-from runtime.bridge.settings import BridgeSettings
-from runtime.bridge.timebase import Stamped, TimeBase
-from runtime.core.batches import BatchPolicy, BatchSettings, batch_of
-from runtime.core.errors import QuadnetError
-from runtime.core.ratelimit import RateLimit
-from runtime.core.topics import imu_topic
+from quadnet.contract.messages_pb2 import BridgeSensorStatus, BridgeStatus, ImuSample
+from quadnet.runtime.bridge import protocol as P
+from quadnet.runtime.bridge.output import BRIDGE_STATUS_TOPIC, BridgeRecorder, Publishers, flight_metadata
+from quadnet.runtime.bridge.sensor import LINK_ERRORS, BleBackend, DotSession
+from quadnet.runtime.bridge.settings import BridgeSettings
+from quadnet.runtime.bridge.timebase import Stamped, TimeBase
+from quadnet.runtime.core.batches import BatchPolicy, BatchSettings, batch_of
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.ratelimit import RateLimit
+from quadnet.runtime.core.topics import imu_topic
 
 State = BridgeSensorStatus.State
 _LATENCY_SLOTS = 1 << 16  # the last this many arrival-to-publish latencies are kept (bench, diagnostics)
@@ -95,8 +95,8 @@ class Bridge:
         self._late: dict[int, asyncio.Task] = {}  # bring-ups still going when the others started
         self._messages = {k: ImuSample(drone_id=settings.drone_id, imu_id=k) for k in self.sessions}
         self._direct_perf_ns = -1  # the notification being handled: its sample is published at once
-        # Batched output (runtime.core.batches' rule on the arrival clock, perf_counter ns): each IMU's
-        # samples not yet published, and the arrival of the oldest one.
+        # Batched output (quadnet.runtime.core.batches' rule on the arrival clock, perf_counter ns): each
+        # IMU's samples not yet published, and the arrival of the oldest one.
         self._batches = (
             None
             if settings.single_samples

@@ -6,7 +6,7 @@
     runtime bridge --scan [--seconds 10]
 
 Needs the ``bridge`` extra (bleak, bleak-retry-connector); ``--emulate SPEC.json`` runs it against fake DOTs
-on an emulated radio instead (``runtime.bridge.emulation``, needs bumble: the ``dev`` extra).
+on an emulated radio instead (``quadnet.runtime.bridge.emulation``, needs bumble: the ``dev`` extra).
 """
 
 from __future__ import annotations
@@ -21,11 +21,11 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
 
-from runtime.bridge.protocol import FILTER_PROFILES, LIVE_RATES_HZ, PAYLOADS
-from runtime.bridge.settings import DEFAULTS, SYNC_MODES, BridgeSettings, parse_sensor
-from runtime.core.errors import QuadnetError
-from runtime.core.manifest import TRAJECTORIES
-from runtime.edge.arguments import zenoh_options, zenoh_settings
+from quadnet.runtime.bridge.protocol import FILTER_PROFILES, LIVE_RATES_HZ, PAYLOADS
+from quadnet.runtime.bridge.settings import DEFAULTS, SYNC_MODES, BridgeSettings, parse_sensor
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.manifest import TRAJECTORIES
+from quadnet.runtime.edge.arguments import zenoh_options, zenoh_settings
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -160,8 +160,8 @@ def run(args: argparse.Namespace) -> int:
         raise QuadnetError(
             "give the sensors: --sensor 1=MAC ... --sensor 4=MAC (runtime bridge --scan lists them)"
         )
-    from runtime.edge.transport import open_session, plan_session
-    from runtime.flightlog import check_recording_path
+    from quadnet.runtime.edge.transport import open_session, plan_session
+    from quadnet.runtime.flightlog import check_recording_path
 
     if settings.record is not None:  # before any sensor is touched, not at the end of the flight
         check_recording_path(settings.record)
@@ -176,7 +176,7 @@ def _check_emulation(path: Path) -> None:
     if not path.is_file():
         raise QuadnetError(f"--emulate {path}: no such file")
     try:
-        from runtime.bridge.emulation.world import check_spec, load_spec
+        from quadnet.runtime.bridge.emulation.world import check_spec, load_spec
     except ImportError as exc:
         raise QuadnetError(f"--emulate needs bumble, the dev extra ({exc.name} is not installed)") from exc
     check_spec(load_spec(path))
@@ -194,13 +194,13 @@ def _log(text: str) -> None:
 
 @asynccontextmanager
 async def _backend(emulate: Path | None) -> AsyncIterator[Any]:
-    from runtime.bridge.sensor import BleBackend
+    from quadnet.runtime.bridge.sensor import BleBackend
 
     if emulate is None:
         yield BleBackend()
         return
     try:
-        from runtime.bridge.emulation.world import emulated
+        from quadnet.runtime.bridge.emulation.world import emulated
     except ImportError as exc:
         raise QuadnetError(f"--emulate needs bumble, the dev extra ({exc.name} is not installed)") from exc
     async with emulated(emulate) as backend:
@@ -224,7 +224,7 @@ async def _preflight(backend: Any) -> None:
 async def _scan(seconds: float, emulate: Path | None) -> int:
     from bleak import BleakScanner
 
-    from runtime.bridge.protocol import is_dot
+    from quadnet.runtime.bridge.protocol import is_dot
 
     async with _backend(emulate) as backend:
         await _preflight(backend)
@@ -246,8 +246,8 @@ async def _scan(seconds: float, emulate: Path | None) -> int:
 
 
 async def _serve(settings: BridgeSettings, session: Any, emulate: Path | None) -> int:
-    from runtime.bridge.bridge import Bridge
-    from runtime.bridge.output import BridgeRecorder, Publishers
+    from quadnet.runtime.bridge.bridge import Bridge
+    from quadnet.runtime.bridge.output import BridgeRecorder, Publishers
 
     async with _backend(emulate) as backend:
         await _preflight(backend)

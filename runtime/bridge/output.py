@@ -19,10 +19,15 @@ from typing import Any
 import zenoh
 from google.protobuf.message import Message
 
-from proto.quadnet.v1.messages_pb2 import BridgeStatus, ImuBatch, ImuSample
-from runtime.core.topics import BRIDGE_STATUS_TOPIC, imu_topic, key
-from runtime.edge.transport import proto_publisher
-from runtime.flightlog import FLIGHT_METADATA, RECORDING_FLUSH_EVERY_NS, FlightLogWriter, encode_metadata
+from quadnet.contract.messages_pb2 import BridgeStatus, ImuBatch, ImuSample
+from quadnet.runtime.core.topics import BRIDGE_STATUS_TOPIC, imu_topic, key
+from quadnet.runtime.edge.transport import proto_publisher
+from quadnet.runtime.flightlog import (
+    FLIGHT_METADATA,
+    RECORDING_FLUSH_EVERY_NS,
+    FlightLogWriter,
+    encode_metadata,
+)
 
 RECORDED_BY = "runtime bridge --record"
 

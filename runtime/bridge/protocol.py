@@ -12,7 +12,7 @@ import math
 import struct
 from dataclasses import dataclass
 
-from runtime.core.errors import QuadnetError
+from quadnet.runtime.core.errors import QuadnetError
 
 _BASE_UUID = "1517{:04x}-4947-11e9-8646-d663bd873d93"  # 1.1
 

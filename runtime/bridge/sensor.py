@@ -1,6 +1,6 @@
 """One DOT's BLE session on bleak's public API: find, connect (bleak-retry-connector, one sensor at a time),
 configure, synchronise, stream, stop. The order of calls is the specification's (XD0506P rev C, 3.8, 5.3.5);
-``runtime.bridge.bridge`` decides when to make them.
+``quadnet.runtime.bridge.bridge`` decides when to make them.
 
 The same code drives a real DOT through the platform's bleak backend (BlueZ on Linux) and a fake one
 through any other backend (``BleBackend``: bleak's ``backend=`` keyword and the scanner's), with the clock
@@ -20,9 +20,9 @@ from bleak import BleakClient, BleakScanner
 from bleak.exc import BleakError
 from bleak_retry_connector import establish_connection
 
-from runtime.bridge import protocol as P
-from runtime.bridge.settings import BridgeSettings, SensorSpec
-from runtime.core.errors import QuadnetError
+from quadnet.runtime.bridge import protocol as P
+from quadnet.runtime.bridge.settings import BridgeSettings, SensorSpec
+from quadnet.runtime.core.errors import QuadnetError
 
 
 class Clock(Protocol):

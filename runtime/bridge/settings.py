@@ -6,14 +6,14 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from runtime.bridge.protocol import FILTER_PROFILES, LIVE_RATES_HZ, PAYLOADS, mac_octets
-from runtime.bridge.timebase import TimeBaseSettings
-from runtime.core.errors import QuadnetError
-from runtime.core.manifest import TRAJECTORIES
-from runtime.edge.settings import TrackerSettings, ZenohSettings
+from quadnet.runtime.bridge.protocol import FILTER_PROFILES, LIVE_RATES_HZ, PAYLOADS, mac_octets
+from quadnet.runtime.bridge.timebase import TimeBaseSettings
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.manifest import TRAJECTORIES
+from quadnet.runtime.edge.settings import TrackerSettings, ZenohSettings
 
 SYNC_MODES = ("auto", "on", "off")
-MAX_SENSORS = 8  # the runtime accepts IMU ids 1..8 (runtime.edge.settings.TrackerSettings.max_imus)
+MAX_SENSORS = 8  # the runtime accepts IMU ids 1..8 (quadnet.runtime.edge.settings.TrackerSettings.max_imus)
 
 
 @dataclass(frozen=True)
@@ -65,9 +65,9 @@ class BridgeSettings:
     # A sensor whose first notifications all arrive shorter than the payload: the link's MTU is too small.
     truncated_limit: int = 3
     timebase: TimeBaseSettings = field(default_factory=TimeBaseSettings)
-    # The samples go out in ImuBatch messages (runtime.core.batches: a batch ends this long after its first
-    # sample's arrival, at 8 samples, and right after an epoch's last two grid times); True: one ImuSample
-    # per notification.
+    # The samples go out in ImuBatch messages (quadnet.runtime.core.batches: a batch ends this long after its
+    # first sample's arrival, at 8 samples, and right after an epoch's last two grid times); True: one
+    # ImuSample per notification.
     single_samples: bool = False
     batch_max_age_s: float = 0.05
 

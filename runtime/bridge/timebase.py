@@ -1,10 +1,10 @@
 """One common time base for the bridge's sensors: what ``ImuSample.sensor_time_us`` and ``packet_counter``
 mean on a live stream.
 
-The runtime's tracker treats every IMU's ``sensor_time_us`` as one clock (``runtime.edge.tracker``). A DOT
-stamps each sample with its SampleTimeFine (us since power-on, uint32, wraps every 71.6 min, back to 0 at
-a reboot); after a successful sync all synced DOTs share the root's clock. So, per sample of a sensor
-(``raw`` SampleTimeFine, ``arrival`` the bridge's monotonic clock at the notification, both us):
+The runtime's tracker treats every IMU's ``sensor_time_us`` as one clock (``quadnet.runtime.edge.tracker``). A
+DOT stamps each sample with its SampleTimeFine (us since power-on, uint32, wraps every 71.6 min, back to 0 at
+a reboot); after a successful sync all synced DOTs share the root's clock. So, per sample of a sensor (``raw``
+SampleTimeFine, ``arrival`` the bridge's monotonic clock at the notification, both us):
 
 1. Unwrap: ``d = (raw - last_raw) mod 2^32`` plus the multiple of 2^32 that brings ``d`` nearest the host
    time elapsed between the two notifications (so a wrap, or a long outage while the DOT kept measuring,
@@ -35,7 +35,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from runtime.core.errors import QuadnetError
+from quadnet.runtime.core.errors import QuadnetError
 
 WRAP = 1 << 32
 SYNCED_GROUP = "synced"

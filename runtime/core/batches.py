@@ -9,10 +9,10 @@ A batch is a latency trade: its samples wait for its last one. So a batch ends
   arrival clock; before its next sample would make it older): an IMU that goes quiet never holds its last
   samples back longer than that;
 - right after the sample that reaches an epoch's second-to-last grid time, and after the one that reaches
-  its last: the runtime builds an epoch's window ahead on the first of them and closes the epoch on the
-  second (``runtime.edge.tracker``), so neither waits for a batch to fill. The grid is the runtime's: epoch
-  k's window starts k * window_s after the drone's first sample (the stream's first sample goes out alone,
-  so that it is the runtime's first sample too), on the models' grid (``runtime.core.windows``'
+  its last: the runtime builds an epoch's window ahead on the first of them and closes the epoch on the second
+  (``quadnet.runtime.edge.tracker``), so neither waits for a batch to fill. The grid is the runtime's: epoch
+  k's window starts k * window_s after the drone's first sample (the stream's first sample goes out alone, so
+  that it is the runtime's first sample too), on the models' grid (``quadnet.runtime.core.windows``'
   ``DEFAULT_WINDOW``, the shipped models' 120 Hz, 120 samples).
 
 Where a batch ends changes no estimate (the runtime's tracker gives the same epochs for any split of a
@@ -25,10 +25,10 @@ import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
-from proto.quadnet.v1.messages_pb2 import ImuBatch, ImuSample
-from runtime.core.errors import QuadnetError
-from runtime.core.timebase import nearest_branch_us
-from runtime.core.windows import DEFAULT_WINDOW, WindowSpec
+from quadnet.contract.messages_pb2 import ImuBatch, ImuSample
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.timebase import nearest_branch_us
+from quadnet.runtime.core.windows import DEFAULT_WINDOW, WindowSpec
 
 
 @dataclass(frozen=True)

@@ -2,19 +2,19 @@
 ``metadata_props`` (string -> string) and a doc string, so that a file copied alone still says which
 model it is, what it eats and who made it.
 
-``trainer`` writes them (``trainer.contract.stamp_contract``, at export and by ``trainer stamp``) and the
-runtime compares what onnxruntime reads back (``custom_metadata_map``) with the manifest before it runs a
-file (``runtime.edge.inference``). The same function (``metadata``) gives both sides the expected values,
-so they cannot drift apart. Keys are ``quadnet.*``; other keys (e.g. the quantizer's) are left alone.
+``trainer`` writes them (``quadnet.trainer.contract.stamp_contract``, at export and by ``trainer stamp``) and
+the runtime compares what onnxruntime reads back (``custom_metadata_map``) with the manifest before it runs a
+file (``quadnet.runtime.edge.inference``). The same function (``metadata``) gives both sides the expected
+values, so they cannot drift apart. Keys are ``quadnet.*``; other keys (e.g. the quantizer's) are left alone.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 
-from runtime.core.errors import QuadnetError
-from runtime.core.labels import DISPLACEMENT, DISPLACEMENT_FRAME
-from runtime.core.manifest import DISPLACEMENT_COLUMNS, FIX, MANIFEST, ModelEntry
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.labels import DISPLACEMENT, DISPLACEMENT_FRAME
+from quadnet.runtime.core.manifest import DISPLACEMENT_COLUMNS, FIX, MANIFEST, ModelEntry
 
 PREFIX = "quadnet."
 VERSION = "1"

@@ -1,7 +1,7 @@
 """A flight in memory: every IMU's samples and the ground truth as numpy arrays, with the flight's metadata.
 
-What ``runtime.flightlog.read_flight`` gives from an MCAP log, and what the labels, the scoring and the
-trainer's windows are computed from. numpy only.
+What ``quadnet.runtime.flightlog.read_flight`` gives from an MCAP log, and what the labels, the scoring and
+the trainer's windows are computed from. numpy only.
 """
 
 from __future__ import annotations

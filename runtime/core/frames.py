@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from runtime.core.errors import QuadnetError
+from quadnet.runtime.core.errors import QuadnetError
 
 EARTH_RADIUS_M = 6_378_137.0
 # The rotation taking ENU axes to NED axes (x and y swapped, z flipped), as the pose of a frame "ned" in a

@@ -8,9 +8,9 @@ circular mean: raw yaw angles are never averaged.
 - ``SensorHeading``: the sensors' own orientation (``euler_deg`` yaw or ``quat``).
 - ``AhrsHeading``: an imufusion AHRS per sensor on gyro + accelerometer (no magnetometer), same combination.
 
-Both give a heading *relative to the start*; ``runtime.edge.navigation`` aligns it to the truth's course
-over the first seconds, or to ``reference_deg`` (the sensors' own magnetic heading at start) when there is
-no truth.
+Both give a heading *relative to the start*; ``quadnet.runtime.edge.navigation`` aligns it to the truth's
+course over the first seconds, or to ``reference_deg`` (the sensors' own magnetic heading at start) when there
+is no truth.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.core.flight import ImuArrays
+from quadnet.runtime.core.flight import ImuArrays
 
 GRAVITY_MPS2 = 9.80665
 
@@ -96,8 +96,8 @@ def yaw_sums(yaw_deg: np.ndarray) -> YawSums:
 
 
 def imu_yaw_deg(imu: ImuArrays) -> np.ndarray:
-    """Each sample's ENU yaw (deg) as the runtime's decoder reads it (``runtime.edge.codec``): the Euler
-    angles' where the sample carries them, else its quaternion's, else NaN."""
+    """Each sample's ENU yaw (deg) as the runtime's decoder reads it (``quadnet.runtime.edge.codec``): the
+    Euler angles' where the sample carries them, else its quaternion's, else NaN."""
     yaw = np.full(len(imu), np.nan)
     if imu.quat is not None:
         w, x, y, z = (np.asarray(imu.quat, np.float64)[:, i] for i in range(4))

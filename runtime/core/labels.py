@@ -1,10 +1,10 @@
 """Evaluation epochs of a flight and their truth labels (what a model is trained and scored against).
 
-Epoch k is the IMU window that starts at k * window_s on the flight's common time base (brief, "Time base
-and epochs"): seconds from the earliest unwrapped sensor time of any IMU. An epoch exists when at least one
-of the chosen IMUs covers its window (``runtime.core.windows.covers``, the test ``imu_window`` makes) and the
-truth covers both label times. Its labels come from the truth at s - offset and s + window_s - offset,
-where offset is the flight's ``imu_to_truth_offset_s`` (positive: the IMU lags the truth):
+Epoch k is the IMU window that starts at k * window_s on the flight's common time base (brief, "Time base and
+epochs"): seconds from the earliest unwrapped sensor time of any IMU. An epoch exists when at least one of the
+chosen IMUs covers its window (``quadnet.runtime.core.windows.covers``, the test ``imu_window`` makes) and the
+truth covers both label times. Its labels come from the truth at s - offset and s + window_s - offset, where
+offset is the flight's ``imu_to_truth_offset_s`` (positive: the IMU lags the truth):
 
 - distance: planar distance between the two (north, east) positions, metres;
 - height: height_m at the end minus height_m at the start, metres (up positive);
@@ -23,11 +23,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
-from runtime.core.flight import FlightLog
-from runtime.core.heading import SensorHeading, YawSums, circular_mean_deg, imu_yaw_deg, yaw_sums
-from runtime.core.timebase import imu_times_s, truth_times_s
-from runtime.core.windows import DEFAULT_WINDOW, WindowSpec, covers
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.flight import FlightLog
+from quadnet.runtime.core.heading import SensorHeading, YawSums, circular_mean_deg, imu_yaw_deg, yaw_sums
+from quadnet.runtime.core.timebase import imu_times_s, truth_times_s
+from quadnet.runtime.core.windows import DEFAULT_WINDOW, WindowSpec, covers
 
 TASKS = ("distance", "height")
 _EPS_S = 1e-9  # float slack when an epoch ends exactly on the last truth or IMU sample
@@ -161,16 +161,16 @@ def truth_deltas(
 
 # ------------------------------------------------------------------------------------ displacement task
 #
-# The displacement model predicts each epoch's displacement in a gravity-aligned yaw frame: forward, left,
-# up (metres). "Forward" is the runtime's own sensor heading psi (``runtime.core.heading.SensorHeading``,
-# fed each window's yaw sums exactly as the tracker feeds the navigator) plus one constant per flight, c:
-# the circular mean over the flight's epochs of (truth compass heading - psi), so that forward is the nose.
-# With D = north + i east the truth's planar displacement over the window,
+# The displacement model predicts each epoch's displacement in a gravity-aligned yaw frame: forward, left, up
+# (metres). "Forward" is the runtime's own sensor heading psi (``quadnet.runtime.core.heading.SensorHeading``,
+# fed each window's yaw sums exactly as the tracker feeds the navigator) plus one constant per flight, c: the
+# circular mean over the flight's epochs of (truth compass heading - psi), so that forward is the nose. With D
+# = north + i east the truth's planar displacement over the window,
 #
 #     forward - i left = D exp(-i (psi + c)),   up = the height change,
 #
 # and the runtime rotates a prediction back with exp(i (psi + g)), g its alignment on the first seconds of
-# truth (``runtime.edge.navigation``): with perfect labels g = c and the truth comes back exactly.
+# truth (``quadnet.runtime.edge.navigation``): with perfect labels g = c and the truth comes back exactly.
 
 DISPLACEMENT = "displacement"
 DISPLACEMENT_AXES = ("forward", "left", "up")
@@ -209,7 +209,7 @@ class DisplacementLabels:
 
 def window_yaw_sums(t_s: np.ndarray, yaw_deg: np.ndarray, start_s: float, spec: WindowSpec) -> YawSums:
     """One IMU's yaw sums of the window starting at ``start_s``: its samples from the start to the last
-    grid time, as the tracker sums them (``runtime.edge.imu_state``)."""
+    grid time, as the tracker sums them (``quadnet.runtime.edge.imu_state``)."""
     grid = spec.grid_s(start_s)
     lo, hi = np.searchsorted(t_s, grid[0], side="left"), np.searchsorted(t_s, grid[-1], side="right")
     return yaw_sums(yaw_deg[lo:hi])

@@ -2,10 +2,10 @@
 
 ``trainer export`` writes it (``ModelEntry.to_json``, ``write_manifest``) and the runtime reads it
 (``read_manifest``): the same type both ways, so what one writes is exactly what the other reads. An entry
-says which file does which task for which trajectory and precision, the window it eats (rate, samples,
-channel order and units, raw SI: the normalization is inside the graph), its input and output, the split
-and metrics it was chosen on, the command that made it, and its sha256; a float32 entry may carry its
-streaming pair (``trainer.streaming``: a prefix graph on the first T-1 columns, a close graph on the last).
+says which file does which task for which trajectory and precision, the window it eats (rate, samples, channel
+order and units, raw SI: the normalization is inside the graph), its input and output, the split and metrics
+it was chosen on, the command that made it, and its sha256; a float32 entry may carry its streaming pair
+(``quadnet.trainer.streaming``: a prefix graph on the first T-1 columns, a close graph on the last).
 
 Reading checks the whole directory: every listed file exists and matches its sha256 (its bytes are kept,
 so a session is built from exactly what was checked), no ONNX file is left unlisted, names are unique.
@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
-from runtime.core.labels import DISPLACEMENT, DISPLACEMENT_FRAME
-from runtime.core.windows import CHANNEL_UNITS, CHANNELS, WindowSpec
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.labels import DISPLACEMENT, DISPLACEMENT_FRAME
+from quadnet.runtime.core.windows import CHANNEL_UNITS, CHANNELS, WindowSpec
 
 MANIFEST = "manifest.json"
 SCALAR_TASKS = ("distance", "height")

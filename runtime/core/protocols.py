@@ -13,8 +13,8 @@ The evaluation protocols (issue 18), of a flight lasting d seconds:
 - C: GNSS lost from 25% to 75% of the flight, back for the last quarter;
 - D: B with one fix in ten replaced by a 30 m jump.
 
-The replay (``runtime.edge.replay``), the offline runner (``runtime.edge.runner``) and the trainer's protocol
-tables (``trainer.protocols``) all apply a plan through ``GnssPlan.apply``.
+The replay (``quadnet.runtime.edge.replay``), the offline runner (``quadnet.runtime.edge.runner``) and the
+trainer's protocol tables (``quadnet.trainer.protocols``) all apply a plan through ``GnssPlan.apply``.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
+from quadnet.runtime.core.errors import QuadnetError
 
 PROTOCOLS = ("A", "B", "C", "D")
 # A dataset log's replay, unless told otherwise: the truth of the first seconds only (the paper's protocol,

@@ -3,8 +3,8 @@
 - ``metrics``: RMSE, max |error|, error STD and bias of per-epoch predictions against their labels (the
   paper's Tables 3-8, the baselines, validation).
 - ``evaluate``: a run's per-epoch estimates (a ``Track``) against the truth: the per-epoch distance (and
-  height) RMSE on the labels of ``runtime.core.labels``, the final and RMS planar position error, the final
-  down error, and the final error as % of the distance flown. Positions are compared with the truth at
+  height) RMSE on the labels of ``quadnet.runtime.core.labels``, the final and RMS planar position error, the
+  final down error, and the final error as % of the distance flown. Positions are compared with the truth at
   each epoch's end (truth time = IMU time - the flight's IMU-to-truth offset). Where the track says which
   epochs the navigation filter dead-reckoned (``Track.source``), every GNSS outage too: each stretch of at
   least ``MIN_OUTAGE_S`` without a fused fix, from the last fix before it to the last epoch before the next
@@ -19,11 +19,11 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
-from runtime.core.flight import FlightLog
-from runtime.core.labels import displacement_labels, labels_at
-from runtime.core.timebase import truth_times_s
-from runtime.core.windows import DEFAULT_WINDOW, WindowSpec
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.flight import FlightLog
+from quadnet.runtime.core.labels import displacement_labels, labels_at
+from quadnet.runtime.core.timebase import truth_times_s
+from quadnet.runtime.core.windows import DEFAULT_WINDOW, WindowSpec
 
 # An outage in the summary: a stretch of at least this long without a fused fix (issue 18).
 MIN_OUTAGE_S = 5.0
@@ -308,8 +308,8 @@ def _navigation(
 
 
 def _calibration(track: Track, flight: FlightLog, spec: WindowSpec, final_error: tuple[float, float]) -> dict:
-    """The displacement path's uncertainty on this flight: epochs within 1 sigma per axis (labels in the
-    label frame, ``runtime.core.labels.displacement_labels``), the final position's sigma and its planar
+    """The displacement path's uncertainty on this flight: epochs within 1 sigma per axis (labels in the label
+    frame, ``quadnet.runtime.core.labels.displacement_labels``), the final position's sigma and its planar
     error in sigmas."""
     assert track.vector_m is not None and track.vector_sigma_m is not None
     assert track.position_sigma_m is not None and track.position_cov_ne_m2 is not None

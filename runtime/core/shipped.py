@@ -12,15 +12,15 @@ from __future__ import annotations
 from importlib import util
 from pathlib import Path
 
-from runtime.core.errors import QuadnetError
+from quadnet.runtime.core.errors import QuadnetError
 
-MODELS_PACKAGE = "runtime.models"  # the folder models/
-FLIGHTS_PACKAGE = "runtime.flights"  # the folder data/flights/
+MODELS_PACKAGE = "quadnet.runtime.models"  # the folder models/
+FLIGHTS_PACKAGE = "quadnet.runtime.flights"  # the folder data/flights/
 # The flights a wheel carries (3.3 MB of data/'s 78 MB): the paper's test flight of each trajectory, what
 # the README's first command replays and what `runtime bench` plays.
 SHIPPED_FLIGHTS = ("horizontal/path_04.mcap", "vertical/path_09.mcap")
 # The top-level import names the distribution installs (tests/test_wheel.py checks the built wheel).
-TOP_LEVEL_PACKAGES = ("proto", "runtime", "trainer")
+TOP_LEVEL_PACKAGES = ("quadnet",)
 _CHECKOUT = Path(__file__).resolve().parents[2]  # the repository root when running from a checkout
 
 

@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
-from runtime.core.flight import FlightLog
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.flight import FlightLog
 
 WRAP_US = 1 << 32
 HALF_WRAP_US = 1 << 31

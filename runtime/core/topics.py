@@ -1,7 +1,7 @@
 """Names of the wire and log contract: Zenoh key expressions, MCAP topics, encoding.
 
 The MCAP topic of a message is the key-expression suffix after ``quadnet/{drone}/``, so a replay and a
-recording use the same names. The message types themselves are ``proto.quadnet.v1.messages_pb2``'s.
+recording use the same names. The message types themselves are ``quadnet.contract.messages_pb2``'s.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ POSITION_TOPIC = "position"
 STATUS_TOPIC = "status"
 BRIDGE_STATUS_TOPIC = "bridge/status"
 IMU_TOPIC_PREFIX = "imu/"
-# MCAP topics for viewers (Foxglove's schemas, runtime.flightlog.foxglove), derived from the others: never
-# published on Zenoh, never a flight's input.
+# MCAP topics for viewers (Foxglove's schemas, quadnet.runtime.flightlog.foxglove), derived from the others:
+# never published on Zenoh, never a flight's input.
 VIEWER_TOPIC_PREFIX = "foxglove/"
 
 

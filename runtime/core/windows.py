@@ -3,7 +3,7 @@
 This module is the single definition of what a window is. The trainer builds its training and evaluation
 windows with it and the runtime builds its streaming windows with it, so that an offline evaluation and a
 live run of the same model on the same flight give the same numbers. Times are seconds on the common time
-base (``runtime.core.timebase``).
+base (``quadnet.runtime.core.timebase``).
 
 Epoch k's window starts at k * window_s; an IMU contributes to an epoch iff its samples cover the window
 (``imu_window``). RDA feeds the model one row, the per-axis mean of the contributing IMUs' windows (sorted
@@ -18,9 +18,9 @@ from itertools import pairwise
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
-from runtime.core.flight import FlightLog, ImuArrays
-from runtime.core.timebase import imu_times_s
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.flight import FlightLog, ImuArrays
+from quadnet.runtime.core.timebase import imu_times_s
 
 CHANNELS = ("acc_x", "acc_y", "acc_z", "gyr_x", "gyr_y", "gyr_z")
 CHANNEL_UNITS = ("m/s^2", "m/s^2", "m/s^2", "deg/s", "deg/s", "deg/s")

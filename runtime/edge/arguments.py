@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from runtime.edge.logs import log_options
-from runtime.edge.settings import ZENOH_MODES, ZenohSettings
+from quadnet.runtime.edge.logs import log_options
+from quadnet.runtime.edge.settings import ZENOH_MODES, ZenohSettings
 
 
 def zenoh_options(parser: argparse.ArgumentParser, suppress: bool = False) -> None:

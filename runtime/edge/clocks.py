@@ -19,8 +19,8 @@ along nor makes them look silent.
 
 from __future__ import annotations
 
-from runtime.core.timebase import HALF_WRAP_US, WRAP_US, nearest_branch_us
-from runtime.edge.diagnostics import Counters
+from quadnet.runtime.core.timebase import HALF_WRAP_US, WRAP_US, nearest_branch_us
+from quadnet.runtime.edge.diagnostics import Counters
 
 # An IMU counts for the others' clock while it delivered within this many samples per known IMU.
 _FRESH_ROUNDS = 16

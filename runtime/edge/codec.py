@@ -2,7 +2,7 @@
 and ``Estimate`` -> ``quadnet.v1.PositionEstimate``.
 
 Every input message is checked once, here and in the tracker, and either used or dropped and counted by
-one reason (``runtime.edge.diagnostics.DROP_REASONS``):
+one reason (``quadnet.runtime.edge.diagnostics.DROP_REASONS``):
 
 - payload: larger than ``max_payload_bytes`` (not parsed: ``oversize``); does not parse, lacks acc or gyr,
   names another IMU or drone than its key (``malformed``); ``timestamp_ns`` past 2^63 (``out_of_range``);
@@ -33,12 +33,12 @@ from collections.abc import Callable
 from google.protobuf.message import DecodeError, Message
 from google.protobuf.unknown_fields import UnknownFieldSet
 
-from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuBatch, ImuSample, PositionEstimate
-from runtime.core.batches import samples_of, well_formed
-from runtime.core.heading import yaw_from_quat_deg
-from runtime.core.topics import TRUTH_TOPIC, imu_topic
-from runtime.edge.navigation.navigator import Estimate
-from runtime.edge.tracker import Tracker
+from quadnet.contract.messages_pb2 import GroundTruth, ImuBatch, ImuSample, PositionEstimate
+from quadnet.runtime.core.batches import samples_of, well_formed
+from quadnet.runtime.core.heading import yaw_from_quat_deg
+from quadnet.runtime.core.topics import TRUTH_TOPIC, imu_topic
+from quadnet.runtime.edge.navigation.navigator import Estimate
+from quadnet.runtime.edge.tracker import Tracker
 
 _RENEW_BYTES = 256 * 1024
 _MAX_TIMESTAMP_NS = (1 << 63) - 1

@@ -6,7 +6,7 @@ import math
 import sys
 from typing import TextIO
 
-from runtime.edge.navigation.navigator import Estimate
+from quadnet.runtime.edge.navigation.navigator import Estimate
 
 
 def epoch_line(e: Estimate) -> str:

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
+from quadnet.runtime.core.errors import QuadnetError
 
 SCHEMA = "quadnet.runtime.diagnostics/1"
 DROP_REASONS = (
@@ -71,8 +71,9 @@ class Counters:
     imus_left_out: int = 0  # (epoch, IMU) pairs where a known IMU did not contribute
     imus_disagreeing: int = 0  # of which its window disagreed with the others' (clock, rate)
     imus_drifting: int = 0  # (epoch, IMU) pairs flagged: its clock drifts against the others' (still used)
-    # The navigation filter's GNSS fixes (runtime.edge.navigation.gnss): fused, rejected by its innovation
-    # gate, stale (too late, too far ahead or over the buffer), and resets on rejected fixes that agreed.
+    # The navigation filter's GNSS fixes (quadnet.runtime.edge.navigation.gnss): fused, rejected by its
+    # innovation gate, stale (too late, too far ahead or over the buffer), and resets on rejected fixes that
+    # agreed.
     gnss_fused: int = 0
     gnss_rejected: int = 0
     gnss_stale: int = 0

@@ -5,7 +5,7 @@ sample.
 (``quadnet/*/**``), each with its own ``Decoder``, ``Tracker``, ``Navigator`` and
 ``quadnet/{drone}/position`` publisher. All the trackers of a fleet write into one list (``outbox``),
 so that the worker runs the models of every drone's epochs in one call per model
-(``runtime.edge.inference.Inference``).
+(``quadnet.runtime.edge.inference.Inference``).
 
 Routes are cached per key expression string, so a sample costs one dict lookup to find its drone and
 topic.
@@ -21,10 +21,10 @@ from enum import Enum
 import zenoh
 from google.protobuf.message import Message
 
-from proto.quadnet.v1.messages_pb2 import DroneStatus, PositionEstimate
-from runtime.core.errors import QuadnetError
-from runtime.core.ratelimit import RateLimit
-from runtime.core.topics import (
+from quadnet.contract.messages_pb2 import DroneStatus, PositionEstimate
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.ratelimit import RateLimit
+from quadnet.runtime.core.topics import (
     BRIDGE_STATUS_TOPIC,
     KEY_PREFIX,
     POSITION_TOPIC,
@@ -33,18 +33,20 @@ from runtime.core.topics import (
     imu_id_from_topic,
     key,
 )
-from runtime.edge.codec import Decoder
-from runtime.edge.diagnostics import Counters, total
-from runtime.edge.inference import ModelSet
-from runtime.edge.navigation.navigator import Navigator
-from runtime.edge.settings import TrackerSettings
-from runtime.edge.tracker import ClosedEpoch, EpochHead, LookAhead, Tracker
-from runtime.edge.transport import KeyPut, encoding_of
+from quadnet.runtime.edge.codec import Decoder
+from quadnet.runtime.edge.diagnostics import Counters, total
+from quadnet.runtime.edge.inference import ModelSet
+from quadnet.runtime.edge.navigation.navigator import Navigator
+from quadnet.runtime.edge.settings import TrackerSettings
+from quadnet.runtime.edge.tracker import ClosedEpoch, EpochHead, LookAhead, Tracker
+from quadnet.runtime.edge.transport import KeyPut, encoding_of
 
 ANY_DRONE = "*"
 _SEARCH_S = 0.05  # a full fleet is searched for a squatter's slot at most this often
 _STATUS_ENCODING = encoding_of(DroneStatus)
-WAKE_TOPIC = "_runtime/wake"  # the worker's session-local wake-up samples (runtime.edge.transport.Inbound)
+WAKE_TOPIC = (
+    "_runtime/wake"  # the worker's session-local wake-up samples (quadnet.runtime.edge.transport.Inbound)
+)
 _FLEET_WAKE_DRONE = "_runtime"
 
 

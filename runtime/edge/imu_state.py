@@ -1,5 +1,5 @@
 """One IMU inside the tracker: its ring buffer, the samples staged since the last write to it, its window
-prefix (built one sample ahead, ``runtime.edge.lookahead``) and, at an epoch's close, its window.
+prefix (built one sample ahead, ``quadnet.runtime.edge.lookahead``) and, at an epoch's close, its window.
 
 Per sample only lists are appended (by the tracker); the staged samples go into the numpy ring in bulk when an
 epoch needs them (``commit``): a few numpy calls per batch instead of nine scalar writes per sample, the hot
@@ -12,11 +12,11 @@ import math
 
 import numpy as np
 
-from runtime.core.heading import YawSums, yaw_sums
-from runtime.core.windows import WindowSpec, imu_window
-from runtime.edge.clocks import ImuClock
-from runtime.edge.lookahead import WindowPrefix, build_prefix, complete_window
-from runtime.edge.ringbuffer import ImuRing, Span
+from quadnet.runtime.core.heading import YawSums, yaw_sums
+from quadnet.runtime.core.windows import WindowSpec, imu_window
+from quadnet.runtime.edge.clocks import ImuClock
+from quadnet.runtime.edge.lookahead import WindowPrefix, build_prefix, complete_window
+from quadnet.runtime.edge.ringbuffer import ImuRing, Span
 
 # Staged samples of one IMU are written to its ring at the latest when this many are waiting.
 STAGE_LIMIT = 256

@@ -1,7 +1,7 @@
 """The inference stage: which models run (``load_models``) and running them on the trackers' output.
 
-``load_models`` picks one path's models from ``models/manifest.json`` (``runtime.core.manifest``: every file
-sha256-checked, its bytes kept; sessions built and checked by ``runtime.edge.sessions``):
+``load_models`` picks one path's models from ``models/manifest.json`` (``quadnet.runtime.core.manifest``:
+every file sha256-checked, its bytes kept; sessions built and checked by ``quadnet.runtime.edge.sessions``):
 
 - displacement (the default when the manifest has one): the displacement model, one for every trajectory
   ("any") unless the manifest has one for the flight's own trajectory; on a vertical flight also the
@@ -9,11 +9,11 @@ sha256-checked, its bytes kept; sessions built and checked by ``runtime.edge.ses
 - distance (``--model distance``): the paper's scalar models of the flight's trajectory, the distance model
   and, for vertical flights, the height model.
 
-``Inference.run`` takes the trackers' output of a batch (``runtime.edge.tracker``), all drones together: the
-prefix graphs on the epochs' heads, then one call per model and kind for every closed epoch (the close
-graphs for the epochs whose head ran, the whole graphs for the others), and returns each epoch's outputs:
-a float per scalar task and, on the displacement path, the displacement model's 6 values (forward, left,
-up, their log-variances; under ARA the mixture of the IMUs' outputs).
+``Inference.run`` takes the trackers' output of a batch (``quadnet.runtime.edge.tracker``), all drones
+together: the prefix graphs on the epochs' heads, then one call per model and kind for every closed epoch (the
+close graphs for the epochs whose head ran, the whole graphs for the others), and returns each epoch's
+outputs: a float per scalar task and, on the displacement path, the displacement model's 6 values (forward,
+left, up, their log-variances; under ARA the mixture of the IMUs' outputs).
 
 onnxruntime gives each row the same output whatever the batch (checked in the tests), so batching drones
 changes no number.
@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
-from runtime.core.labels import DISPLACEMENT
-from runtime.core.manifest import (
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.labels import DISPLACEMENT
+from quadnet.runtime.core.manifest import (
     ANY_TRAJECTORY,
     FIX,
     MANIFEST,
@@ -39,10 +39,10 @@ from runtime.core.manifest import (
     ModelEntry,
     read_manifest,
 )
-from runtime.core.windows import WindowSpec, epoch_mixtures, epoch_outputs
-from runtime.edge.sessions import MAX_IR, ORT_MAX_IR, ORT_MINIMUM, OnnxModel, onnx_session
-from runtime.edge.settings import MODELS as MODEL_CHOICES
-from runtime.edge.tracker import ClosedEpoch, EpochHead
+from quadnet.runtime.core.windows import WindowSpec, epoch_mixtures, epoch_outputs
+from quadnet.runtime.edge.sessions import MAX_IR, ORT_MAX_IR, ORT_MINIMUM, OnnxModel, onnx_session
+from quadnet.runtime.edge.settings import MODELS as MODEL_CHOICES
+from quadnet.runtime.edge.tracker import ClosedEpoch, EpochHead
 
 __all__ = [
     "MAX_IR",

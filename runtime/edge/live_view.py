@@ -1,12 +1,12 @@
 """``--foxglove [HOST:PORT]``: the run's channels served live over Foxglove's WebSocket protocol.
 
 foxglove-sdk (the optional ``view`` extra) runs the server. The worker never waits for it: ``offer``
-serializes the message and appends it to a bounded queue, or counts it as dropped when the queue is full
-(a slow or stuck viewer); a sender thread hands the queue to the server every ``send_period_s``. The SDK
-itself keeps a bounded backlog per client and drops its oldest messages for a client that cannot keep up.
-The channels are the recording's (``runtime.edge.taps``): ``imu/K``, ``truth``, ``position``, ``status``
-and ``foxglove/...``, protobuf with the message's full name as schema; a message's WebSocket log time is
-the wall clock at handling, as in a recording.
+serializes the message and appends it to a bounded queue, or counts it as dropped when the queue is full (a
+slow or stuck viewer); a sender thread hands the queue to the server every ``send_period_s``. The SDK itself
+keeps a bounded backlog per client and drops its oldest messages for a client that cannot keep up. The
+channels are the recording's (``quadnet.runtime.edge.taps``): ``imu/K``, ``truth``, ``position``, ``status``
+and ``foxglove/...``, protobuf with the message's full name as schema; a message's WebSocket log time is the
+wall clock at handling, as in a recording.
 """
 
 from __future__ import annotations
@@ -21,10 +21,10 @@ from typing import Any
 from google.protobuf.message import Message
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from runtime.core.errors import QuadnetError
-from runtime.core.ratelimit import RateLimit, route_logger
-from runtime.edge import logs
-from runtime.edge.settings import ViewSettings
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.ratelimit import RateLimit, route_logger
+from quadnet.runtime.edge import logs
+from quadnet.runtime.edge.settings import ViewSettings
 
 SERVER_NAME = "quadnet-runtime"
 # foxglove-sdk logs each bad frame a viewer sends (Python logging, logger "foxglove.websocket..."): one

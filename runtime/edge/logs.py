@@ -2,9 +2,9 @@
 object per line (``--log-format json``, for a fleet's log collector), repeated lines rate-limited.
 
 What a person reads on the console stays apart: the per-epoch lines and the replay summary go to stdout as
-plain lines (``runtime.edge.console``), a usage or input error is one plain ``runtime: error:`` line. Every
-long-running command (the runtime, ``replay``, ``router``, ``bridge``, ``mavlink``, the recorder and the live
-view inside the runtime) logs through the loggers named after it, so that one option sets them all.
+plain lines (``quadnet.runtime.edge.console``), a usage or input error is one plain ``runtime: error:`` line.
+Every long-running command (the runtime, ``replay``, ``router``, ``bridge``, ``mavlink``, the recorder and the
+live view inside the runtime) logs through the loggers named after it, so that one option sets them all.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import sys
 import time
 from typing import TextIO
 
-from runtime.core.ratelimit import RateLimit, RateLimitFilter
+from quadnet.runtime.core.ratelimit import RateLimit, RateLimitFilter
 
 LEVELS = ("debug", "info", "warning", "error")
 FORMATS = ("text", "json")

@@ -1,12 +1,12 @@
 """An IMU's window built one sample ahead (its prefix): everything but its last grid point, so that the
 epoch's close, the latency-critical moment, only interpolates that point from the newest samples.
 
-When an IMU's sample reaches the window's second-to-last grid time, the ring buffer already holds every
-sample that the first T-1 grid points, the coverage check and the yaw inside the window depend on up to
-there (``runtime.core.windows.resample`` interpolates each grid point from the two samples around it only).
-At the close the samples that came since (usually one) complete the window: the last gap checks, the
-last point with ``np.interp``'s own formula (checked bit for bit against it in the tests), the stamps
-and yaws. The result is exactly ``runtime.core.windows.imu_window`` on the whole span.
+When an IMU's sample reaches the window's second-to-last grid time, the ring buffer already holds every sample
+that the first T-1 grid points, the coverage check and the yaw inside the window depend on up to there
+(``quadnet.runtime.core.windows.resample`` interpolates each grid point from the two samples around it only).
+At the close the samples that came since (usually one) complete the window: the last gap checks, the last
+point with ``np.interp``'s own formula (checked bit for bit against it in the tests), the stamps and yaws. The
+result is exactly ``quadnet.runtime.core.windows.imu_window`` on the whole span.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.core.windows import WindowSpec, covers, resample
-from runtime.edge.ringbuffer import ImuRing
+from quadnet.runtime.core.windows import WindowSpec, covers, resample
+from quadnet.runtime.edge.ringbuffer import ImuRing
 
 
 @dataclass(frozen=True)

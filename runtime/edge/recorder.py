@@ -1,13 +1,13 @@
 """``--record FILE.mcap``: every input sample and every estimate of a run in one flight log.
 
 Topics as in the contract (``imu/K``, ``truth``, ``position``, ``status``) and Foxglove's views of the
-trajectories (``foxglove/...``, ``runtime.flightlog.foxglove``). Log time = when the runtime handled the
-message (wall clock, never decreasing), so a replay of the recording reproduces the arrival order and
-timing, and the same estimates; publish time = the message's own time (``runtime.edge.taps.OwnClock``).
-Written through ``runtime.flightlog.FlightLogWriter``: the file appears at its path only once complete;
-``close`` (also on SIGINT/SIGTERM) finishes it. Until then ``FILE.mcap.partial`` gets a chunk each
-``RECORDING_FLUSH_EVERY_NS`` of run time, so a process killed outright loses about that much
-(``runtime recover FILE.mcap.partial`` turns the rest into a complete log).
+trajectories (``foxglove/...``, ``quadnet.runtime.flightlog.foxglove``). Log time = when the runtime handled
+the message (wall clock, never decreasing), so a replay of the recording reproduces the arrival order and
+timing, and the same estimates; publish time = the message's own time
+(``quadnet.runtime.edge.taps.OwnClock``). Written through ``quadnet.runtime.flightlog.FlightLogWriter``: the
+file appears at its path only once complete; ``close`` (also on SIGINT/SIGTERM) finishes it. Until then
+``FILE.mcap.partial`` gets a chunk each ``RECORDING_FLUSH_EVERY_NS`` of run time, so a process killed outright
+loses about that much (``runtime recover FILE.mcap.partial`` turns the rest into a complete log).
 """
 
 from __future__ import annotations
@@ -17,7 +17,12 @@ from pathlib import Path
 
 from google.protobuf.message import Message
 
-from runtime.flightlog import FLIGHT_METADATA, RECORDING_FLUSH_EVERY_NS, FlightLogWriter, encode_metadata
+from quadnet.runtime.flightlog import (
+    FLIGHT_METADATA,
+    RECORDING_FLUSH_EVERY_NS,
+    FlightLogWriter,
+    encode_metadata,
+)
 
 RUN_METADATA = "runtime"
 # About a second of a run per chunk: what a kill -9 can cost. Each chunk is compressed on its own, so

@@ -1,8 +1,8 @@
 """``runtime recover FILE.partial [-o OUT.mcap]``: an unfinished recording (or log) made complete.
 
 What a run killed outright (SIGKILL, power) leaves is ``NAME.mcap.partial``: its chunks up to the last
-flush (about a second of run time each, ``runtime.edge.recorder``) and no summary. This writes every
-whole record of it into ``NAME.mcap`` (``runtime.flightlog.recover``) and prints what was salvaged and
+flush (about a second of run time each, ``quadnet.runtime.edge.recorder``) and no summary. This writes every
+whole record of it into ``NAME.mcap`` (``quadnet.runtime.flightlog.recover``) and prints what was salvaged and
 what was lost; the partial file is kept.
 """
 
@@ -12,7 +12,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from runtime.flightlog import RECORDING_FLUSH_EVERY_NS as FLUSH_EVERY_NS
+from quadnet.runtime.flightlog import RECORDING_FLUSH_EVERY_NS as FLUSH_EVERY_NS
 
 
 def register(subparsers: Any) -> None:
@@ -33,7 +33,7 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from runtime.flightlog.recover import default_output, salvage, write_salvage
+    from quadnet.runtime.flightlog.recover import default_output, salvage, write_salvage
 
     found = salvage(args.partial)
     out = args.out or default_output(args.partial)

@@ -1,14 +1,14 @@
 """``runtime replay LOG.mcap``: a flight log published on Zenoh with its recorded timing.
 
 Each ``imu/K`` message goes to ``quadnet/{drone}/imu/K`` and ``truth`` to ``quadnet/{drone}/truth``, with
-``timestamp_ns`` stamped at publish (``time.time_ns()``) and congestion control BLOCK. The IMU samples go
-out in ``ImuBatch`` messages (``runtime.core.batches``: up to 50 ms of one IMU's samples on the replay's
-schedule, a batch ended right after the samples that reach an epoch's last two grid times, and before a
-truth fix the runtime places on arrival), or with ``single_samples`` one ``ImuSample`` per message.
-``--speed X`` plays X times faster; ``--max`` as fast as the subscriber keeps up: it listens to the runtime's
-``quadnet/*/position`` and holds back while more than ``max_backlog_messages`` published samples of a
-drone are not yet covered by an estimate (the estimate's ``window_end_ns`` is the stamp this replay gave
-its last sample), falling back to full speed when no estimate makes progress (nobody computes positions).
+``timestamp_ns`` stamped at publish (``time.time_ns()``) and congestion control BLOCK. The IMU samples go out
+in ``ImuBatch`` messages (``quadnet.runtime.core.batches``: up to 50 ms of one IMU's samples on the replay's
+schedule, a batch ended right after the samples that reach an epoch's last two grid times, and before a truth
+fix the runtime places on arrival), or with ``single_samples`` one ``ImuSample`` per message. ``--speed X``
+plays X times faster; ``--max`` as fast as the subscriber keeps up: it listens to the runtime's
+``quadnet/*/position`` and holds back while more than ``max_backlog_messages`` published samples of a drone
+are not yet covered by an estimate (the estimate's ``window_end_ns`` is the stamp this replay gave its last
+sample), falling back to full speed when no estimate makes progress (nobody computes positions).
 
 A fleet from one process: ``--drone`` repeated plays the flight once per drone, each on its own keys,
 ``--stagger-s`` apart; ``--start-at`` lines several replay processes up on the wall clock, and
@@ -36,16 +36,16 @@ import numpy as np
 import zenoh
 from google.protobuf.message import DecodeError
 
-from proto.quadnet.v1.messages_pb2 import GroundTruth, ImuBatch, ImuSample, PositionEstimate
-from runtime.core.batches import BatchSettings
-from runtime.core.errors import QuadnetError
-from runtime.core.protocols import FixSchedule, GnssPlan, plan_for_log
-from runtime.core.timebase import truth_sensor_time_us, unwrap_us
-from runtime.core.topics import POSITION_TOPIC, TRUTH_TOPIC, imu_id_from_topic, key, schema_name
-from runtime.core.windows import DEFAULT_WINDOW, WindowSpec
-from runtime.edge.settings import ReplaySettings
-from runtime.edge.transport import proto_publisher
-from runtime.flightlog import iter_messages, read_flight_meta, topic_summary
+from quadnet.contract.messages_pb2 import GroundTruth, ImuBatch, ImuSample, PositionEstimate
+from quadnet.runtime.core.batches import BatchSettings
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.protocols import FixSchedule, GnssPlan, plan_for_log
+from quadnet.runtime.core.timebase import truth_sensor_time_us, unwrap_us
+from quadnet.runtime.core.topics import POSITION_TOPIC, TRUTH_TOPIC, imu_id_from_topic, key, schema_name
+from quadnet.runtime.core.windows import DEFAULT_WINDOW, WindowSpec
+from quadnet.runtime.edge.settings import ReplaySettings
+from quadnet.runtime.edge.transport import proto_publisher
+from quadnet.runtime.flightlog import iter_messages, read_flight_meta, topic_summary
 
 # What a log's topics may carry (an IMU's channel either kind: the reader hands a batch on as its samples).
 _SCHEMA_OF = {"imu": (schema_name(ImuSample), schema_name(ImuBatch)), "truth": (schema_name(GroundTruth),)}
@@ -136,7 +136,7 @@ class _Script:
 
     @classmethod
     def load(cls, log_path: str | Path, topics: list[str], gnss: GnssPlan | None = None) -> _Script:
-        """``gnss``: the fixes to publish (``runtime.core.protocols``; None: every fix of the log)."""
+        """``gnss``: the fixes to publish (``quadnet.runtime.core.protocols``; None: every fix of the log)."""
         index = {t: i for i, t in enumerate(topics)}
         schedule = FixSchedule(gnss or GnssPlan())
         topic_index, log_time_ns, base, sensor_time_us = [], [], [], []
@@ -194,9 +194,9 @@ class _Script:
 
 
 def _grid_ends(script: _Script, loop: int, spec: WindowSpec) -> list[bool]:
-    """Which IMU messages of loop ``loop`` end their batch by the grid rule (runtime.core.batches): per
-    IMU, the first sample at or past each epoch's second-to-last and last grid time, on the runtime's
-    time base (from the replay's first sample, which goes out alone)."""
+    """Which IMU messages of loop ``loop`` end their batch by the grid rule (quadnet.runtime.core.batches):
+    per IMU, the first sample at or past each epoch's second-to-last and last grid time, on the runtime's time
+    base (from the replay's first sample, which goes out alone)."""
     imu = [j for j, sh in enumerate(script.shape) if sh is not None]
     ends = [False] * len(script.base)
     if not imu:
@@ -472,8 +472,8 @@ def _play(
 
 
 class _Batches:
-    """One drone's IMU samples in batches (``runtime.core.batches``' rule, on the replay's schedule): each
-    topic's pending samples, published as one ImuBatch when the rule ends it; the fixes in between."""
+    """One drone's IMU samples in batches (``quadnet.runtime.core.batches``' rule, on the replay's schedule):
+    each topic's pending samples, published as one ImuBatch when the rule ends it; the fixes in between."""
 
     def __init__(
         self,

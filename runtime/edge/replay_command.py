@@ -1,4 +1,4 @@
-"""``runtime replay LOG.mcap``: the command line of ``runtime.edge.replay``."""
+"""``runtime replay LOG.mcap``: the command line of ``quadnet.runtime.edge.replay``."""
 
 from __future__ import annotations
 
@@ -8,14 +8,14 @@ import threading
 from dataclasses import replace
 from pathlib import Path
 
-from runtime.core.errors import QuadnetError
-from runtime.core.protocols import DATASET_GNSS_WINDOW_S, GnssPlan, parse_outage
-from runtime.core.shipped import flight_log
-from runtime.edge.arguments import zenoh_options, zenoh_settings
-from runtime.edge.process import EXIT_UNDELIVERED, exit_status, stop_on_signals
-from runtime.edge.replay import ReplayStats, replay_log, replay_topics
-from runtime.edge.settings import DEFAULTS
-from runtime.edge.transport import open_session, plan_session
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.protocols import DATASET_GNSS_WINDOW_S, GnssPlan, parse_outage
+from quadnet.runtime.core.shipped import flight_log
+from quadnet.runtime.edge.arguments import zenoh_options, zenoh_settings
+from quadnet.runtime.edge.process import EXIT_UNDELIVERED, exit_status, stop_on_signals
+from quadnet.runtime.edge.replay import ReplayStats, replay_log, replay_topics
+from quadnet.runtime.edge.settings import DEFAULTS
+from quadnet.runtime.edge.transport import open_session, plan_session
 
 
 def add_replay_options(parser: argparse.ArgumentParser) -> None:
@@ -48,7 +48,7 @@ def add_replay_options(parser: argparse.ArgumentParser) -> None:
 
 
 def add_gnss_options(parser: argparse.ArgumentParser) -> None:
-    """Which of the log's GNSS fixes (its truth) the replay publishes (``runtime.core.protocols``)."""
+    """Which of the log's GNSS fixes (its truth) the replay publishes (``quadnet.runtime.core.protocols``)."""
     parser.add_argument(
         "--gnss-window",
         metavar="S",

@@ -1,8 +1,8 @@
 """Per-IMU preallocated ring buffers of samples on the sensor's own (unwrapped) clock.
 
-``extend`` writes batches of samples into preallocated arrays (no allocation per sample); ``span`` copies
-out, once per epoch, the samples that bracket a window, which ``runtime.core.windows.imu_window`` turns into
-exactly the window it would build from the whole flight's arrays.
+``extend`` writes batches of samples into preallocated arrays (no allocation per sample); ``span`` copies out,
+once per epoch, the samples that bracket a window, which ``quadnet.runtime.core.windows.imu_window`` turns
+into exactly the window it would build from the whole flight's arrays.
 """
 
 from __future__ import annotations
@@ -11,9 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.core.errors import QuadnetError
+from quadnet.runtime.core.errors import QuadnetError
 
-N_VALUES = 6  # runtime.core.windows.CHANNELS: acc x y z (m/s^2), gyr x y z (deg/s)
+N_VALUES = 6  # quadnet.runtime.core.windows.CHANNELS: acc x y z (m/s^2), gyr x y z (deg/s)
 _TAIL = 256  # samples searched first by span(): two windows at 120 Hz
 
 

@@ -22,10 +22,10 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from runtime.edge.logs import log_options
-from runtime.edge.process import signal_name, stop_on_signals
-from runtime.edge.settings import ZenohSettings
-from runtime.edge.transport import open_session, plan_session
+from quadnet.runtime.edge.logs import log_options
+from quadnet.runtime.edge.process import signal_name, stop_on_signals
+from quadnet.runtime.edge.settings import ZenohSettings
+from quadnet.runtime.edge.transport import open_session, plan_session
 
 log = logging.getLogger("router")
 

@@ -1,11 +1,11 @@
 """Offline runner: a flight log replayed through the live pipeline in-process, without Zenoh.
 
 The messages go in log-time order, stamped with their log times (as ``runtime replay`` would stamp them at
-real time), one at a time through the decoder and the tracker, and whatever the tracker puts out goes
-through the inference stage and the navigator at once, as a live worker does at the end of each batch. So
-this gives the live runtime's estimates on the same log. The trainer uses it for its full-trajectory
-figures. Which GNSS fixes it feeds is a ``runtime.core.protocols.GnssPlan``, as ``runtime replay`` would
-publish them (``runtime.core.protocols.plan_for_log``: a dataset log's first 5 s, a recording's every fix).
+real time), one at a time through the decoder and the tracker, and whatever the tracker puts out goes through
+the inference stage and the navigator at once, as a live worker does at the end of each batch. So this gives
+the live runtime's estimates on the same log. The trainer uses it for its full-trajectory figures. Which GNSS
+fixes it feeds is a ``quadnet.runtime.core.protocols.GnssPlan``, as ``runtime replay`` would publish them
+(``quadnet.runtime.core.protocols.plan_for_log``: a dataset log's first 5 s, a recording's every fix).
 """
 
 from __future__ import annotations
@@ -15,21 +15,21 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from proto.quadnet.v1.messages_pb2 import ImuBatch, ImuSample
-from runtime.core.batches import BatchSettings, batched
-from runtime.core.errors import QuadnetError
-from runtime.core.manifest import ANY_TRAJECTORY, TRAJECTORIES
-from runtime.core.protocols import FixSchedule, GnssPlan, plan_for_log
-from runtime.core.scoring import Summary, evaluate
-from runtime.core.timebase import truth_sensor_time_us
-from runtime.core.topics import TRUTH_TOPIC, imu_id_from_topic
-from runtime.edge.codec import Decoder
-from runtime.edge.diagnostics import Counters
-from runtime.edge.inference import Inference, ModelSet, load_models
-from runtime.edge.navigation.navigator import Estimate, Navigator, track_of
-from runtime.edge.settings import DEFAULTS, TrackerSettings
-from runtime.edge.tracker import ClosedEpoch, EpochHead, LookAhead, Tracker
-from runtime.flightlog import iter_messages, read_flight, read_flight_meta
+from quadnet.contract.messages_pb2 import ImuBatch, ImuSample
+from quadnet.runtime.core.batches import BatchSettings, batched
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.manifest import ANY_TRAJECTORY, TRAJECTORIES
+from quadnet.runtime.core.protocols import FixSchedule, GnssPlan, plan_for_log
+from quadnet.runtime.core.scoring import Summary, evaluate
+from quadnet.runtime.core.timebase import truth_sensor_time_us
+from quadnet.runtime.core.topics import TRUTH_TOPIC, imu_id_from_topic
+from quadnet.runtime.edge.codec import Decoder
+from quadnet.runtime.edge.diagnostics import Counters
+from quadnet.runtime.edge.inference import Inference, ModelSet, load_models
+from quadnet.runtime.edge.navigation.navigator import Estimate, Navigator, track_of
+from quadnet.runtime.edge.settings import DEFAULTS, TrackerSettings
+from quadnet.runtime.edge.tracker import ClosedEpoch, EpochHead, LookAhead, Tracker
+from quadnet.runtime.flightlog import iter_messages, read_flight, read_flight_meta
 
 
 @dataclass(frozen=True)
@@ -124,7 +124,7 @@ def run_log_detailed(
 ) -> RunResult:
     """Every epoch's estimate of a flight log (``models``: a loaded ModelSet, or the models directory and
     ``model`` the path to load from it: None the runtime's default; ``gnss``: the fixes fed, as
-    ``runtime.core.protocols.plan_for_log``). ``batches``: the IMU samples in ImuBatches as ``runtime
+    ``quadnet.runtime.core.protocols.plan_for_log``). ``batches``: the IMU samples in ImuBatches as ``runtime
     replay`` publishes them (None: one ImuSample per message)."""
     meta = read_flight_meta(log_path)
     if not isinstance(models, ModelSet):
@@ -215,8 +215,9 @@ def capture_log(
 def navigate(
     capture: Capture, gnss: GnssPlan | None = None, settings: TrackerSettings | None = None
 ) -> RunResult:
-    """The run of a captured log with the plan's fixes (default ``runtime.core.protocols.plan_for_log``)
-    through a fresh navigator (``settings``: default the capture's)."""
+    """The run of a captured log with the plan's fixes (default
+    ``quadnet.runtime.core.protocols.plan_for_log``) through a fresh navigator (``settings``: default the
+    capture's)."""
     assert capture.models is not None
     settings = settings or capture.settings
     plan = plan_for_log(capture.meta, gnss)

@@ -1,12 +1,12 @@
 """The live runtime's lifecycle: models, Zenoh session, subscription, worker, and a clean end.
 
-    load the models (a bad models directory fails before any session exists) -> open the session ->
-    live view and recorder (``runtime.edge.taps``) -> fleet -> subscriber -> worker -> ready line -> serve
-    until SIGINT/SIGTERM (or, with ``--replay``, until the in-process replay is done and flushed) -> stop
-    the worker within the shutdown budget -> close the subscriber, the recording, the view and the session
-    -> summary, diagnostics
+    load the models (a bad models directory fails before any session exists) -> open the session -> live view
+    and recorder (``quadnet.runtime.edge.taps``) -> fleet -> subscriber -> worker -> ready line -> serve until
+    SIGINT/SIGTERM (or, with ``--replay``, until the in-process replay is done and flushed) -> stop the worker
+    within the shutdown budget -> close the subscriber, the recording, the view and the session -> summary,
+    diagnostics
 
-``--drone ID`` serves one drone; ``--drone '*'`` every drone on the network (``runtime.edge.fleet``);
+``--drone ID`` serves one drone; ``--drone '*'`` every drone on the network (``quadnet.runtime.edge.fleet``);
 ``--drone 'east-*'`` the drones whose id matches (a ``*`` inside an id matches any characters, Zenoh's
 ``$*``), so that several runtimes behind one router share a fleet, each drone served by one of them.
 With ``replay`` set, a replay of that log runs in the same process on a second session connected to this
@@ -23,26 +23,33 @@ import time
 from dataclasses import asdict, dataclass, replace
 from typing import TextIO
 
-from runtime.core.errors import QuadnetError
-from runtime.core.frames import GeodeticOrigin
-from runtime.core.scoring import evaluate, format_summary
-from runtime.core.topics import KEY_PREFIX
-from runtime.edge import diagnostics
-from runtime.edge.console import EpochPrinter
-from runtime.edge.fleet import ANY_DRONE, Fleet, Kind, check_drone, subscription_key, wake_key
-from runtime.edge.inference import ModelSet, load_models
-from runtime.edge.live_view import LiveView
-from runtime.edge.navigation.navigator import track_of
-from runtime.edge.process import exit_status, long_lived_heap, signal_name, stop_on_signals
-from runtime.edge.recorder import Recorder
-from runtime.edge.replay import replay_log
-from runtime.edge.runner import settings_for_log, trajectory_of
-from runtime.edge.settings import DEFAULTS, RunSettings, TrackerSettings, ZenohSettings
-from runtime.edge.taps import Taps, contract_topics, viewer_topics
-from runtime.edge.transport import LOOPBACK, Inbound, SessionPlan, connected_to, open_session, plan_session
-from runtime.edge.worker import FLUSH, STOP, TICK, Worker
-from runtime.edge.zenoh_config import inbound_message_bytes, queue_capacity
-from runtime.flightlog import check_recording_path, read_flight, read_flight_meta
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.frames import GeodeticOrigin
+from quadnet.runtime.core.scoring import evaluate, format_summary
+from quadnet.runtime.core.topics import KEY_PREFIX
+from quadnet.runtime.edge import diagnostics
+from quadnet.runtime.edge.console import EpochPrinter
+from quadnet.runtime.edge.fleet import ANY_DRONE, Fleet, Kind, check_drone, subscription_key, wake_key
+from quadnet.runtime.edge.inference import ModelSet, load_models
+from quadnet.runtime.edge.live_view import LiveView
+from quadnet.runtime.edge.navigation.navigator import track_of
+from quadnet.runtime.edge.process import exit_status, long_lived_heap, signal_name, stop_on_signals
+from quadnet.runtime.edge.recorder import Recorder
+from quadnet.runtime.edge.replay import replay_log
+from quadnet.runtime.edge.runner import settings_for_log, trajectory_of
+from quadnet.runtime.edge.settings import DEFAULTS, RunSettings, TrackerSettings, ZenohSettings
+from quadnet.runtime.edge.taps import Taps, contract_topics, viewer_topics
+from quadnet.runtime.edge.transport import (
+    LOOPBACK,
+    Inbound,
+    SessionPlan,
+    connected_to,
+    open_session,
+    plan_session,
+)
+from quadnet.runtime.edge.worker import FLUSH, STOP, TICK, Worker
+from quadnet.runtime.edge.zenoh_config import inbound_message_bytes, queue_capacity
+from quadnet.runtime.flightlog import check_recording_path, read_flight, read_flight_meta
 
 log = logging.getLogger("runtime")
 
@@ -281,7 +288,7 @@ def _taps(run: RunSettings, models: ModelSet, tracker: TrackerSettings, meta: di
         return None
     origin = run.origin or GeodeticOrigin.from_meta(meta.get("geodetic_origin"))
     view = None
-    if run.view:  # every channel advertised from the start (runtime.edge.live_view)
+    if run.view:  # every channel advertised from the start (quadnet.runtime.edge.live_view)
         view = LiveView(run.view, contract_topics(run.imus) + viewer_topics(origin).topics())
     try:
         recorder = _recorder(run, models, tracker, meta, origin) if run.record else None

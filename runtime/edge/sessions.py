@@ -6,7 +6,7 @@ their entries before anything subscribes.
 task, [N, 6] for the displacement task: forward, left, up and their log-variances) and, for a float32 entry,
 its streaming pair (``StreamingModel``), checked against the whole graph on fixed windows (a swapped or
 foreign pair fails here, not in flight). Every file carries its manifest entry's contract in its metadata
-(``runtime.core.contract``), compared with the manifest when its session is built.
+(``quadnet.runtime.core.contract``), compared with the manifest when its session is built.
 """
 
 from __future__ import annotations
@@ -18,10 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from runtime.core import contract
-from runtime.core.errors import QuadnetError
-from runtime.core.manifest import FIX, RTOL, ModelEntry, max_relative_error
-from runtime.core.windows import CHANNELS
+from quadnet.runtime.core import contract
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.manifest import FIX, RTOL, ModelEntry, max_relative_error
+from quadnet.runtime.core.windows import CHANNELS
 
 # The newest ONNX IR version each onnxruntime release loads (measured: a model saved at IR 7..14 loaded by
 # each release, /work/notes/ecosystem.md section 5). ``ORT_MINIMUM`` is pyproject's ``onnxruntime>=`` (a test

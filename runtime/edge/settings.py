@@ -1,7 +1,7 @@
 """Runtime settings: frozen dataclasses with units in the names, one ``DEFAULTS`` constant, validated once.
 
 The model window (rate, samples, channels) is never a constant here: it comes from models/manifest.json
-(``runtime.core.manifest``) with the models.
+(``quadnet.runtime.core.manifest``) with the models.
 """
 
 from __future__ import annotations
@@ -10,12 +10,12 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from runtime.core.errors import QuadnetError
-from runtime.core.frames import GeodeticOrigin
-from runtime.core.labels import DISPLACEMENT
-from runtime.core.manifest import PRECISIONS, TRAJECTORIES
-from runtime.core.protocols import GnssPlan
-from runtime.core.windows import MODES
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.frames import GeodeticOrigin
+from quadnet.runtime.core.labels import DISPLACEMENT
+from quadnet.runtime.core.manifest import PRECISIONS, TRAJECTORIES
+from quadnet.runtime.core.protocols import GnssPlan
+from quadnet.runtime.core.windows import MODES
 
 HEADINGS = ("sensor", "ahrs")
 MODELS = (DISPLACEMENT, "distance")  # --model: the displacement path, the paper's scalar path
@@ -63,9 +63,10 @@ class InputLimits:
 
 @dataclass(frozen=True)
 class NavigationSettings:
-    """The navigation filter (``runtime.edge.navigation``): GNSS fusion while fixes arrive, dead reckoning
-    on the models' epoch displacements when they stop. Noise values and gates were chosen on validation
-    flights only (the crossval folds' held-out non-test flights; reports/crossval.md, "GNSS protocols")."""
+    """The navigation filter (``quadnet.runtime.edge.navigation``): GNSS fusion while fixes arrive, dead
+    reckoning on the models' epoch displacements when they stop. Noise values and gates were chosen on
+    validation flights only (the crossval folds' held-out non-test flights; reports/crossval.md, "GNSS
+    protocols")."""
 
     # A fix without its own accuracy (GroundTruth.horizontal_sigma_m / vertical_sigma_m): this 1-sigma, m.
     default_fix_sigma_m: float = 0.5
@@ -245,7 +246,8 @@ class TrackerSettings:
 
 @dataclass(frozen=True)
 class ZenohSettings:
-    """The Zenoh session (``runtime.edge.zenoh_config``). ``mode`` None: the config file's, else peer."""
+    """The Zenoh session (``quadnet.runtime.edge.zenoh_config``). ``mode`` None: the config file's, else
+    peer."""
 
     mode: str | None = None
     listen: tuple[str, ...] = ()
@@ -291,9 +293,9 @@ class ReplaySettings:
     # the load, or a subscriber holding it back); None: never.
     give_up_late_s: float | None = None
     # Which of the log's GNSS fixes (truth) it publishes (--gnss-window, --gnss-outage); None: a dataset
-    # log's first 5 s, a recording's every fix (``runtime.core.protocols.plan_for_log``).
+    # log's first 5 s, a recording's every fix (``quadnet.runtime.core.protocols.plan_for_log``).
     gnss: GnssPlan | None = None
-    # IMU samples go out in ImuBatch messages (runtime.core.batches: a batch ends at this age on the
+    # IMU samples go out in ImuBatch messages (quadnet.runtime.core.batches: a batch ends at this age on the
     # replay's schedule, at 8 samples, and right after an epoch's last two grid times); True: one
     # ImuSample per message, the contract's worst case for a subscriber.
     single_samples: bool = False
@@ -321,11 +323,11 @@ class ReplaySettings:
 class ServiceSettings:
     """The live pipeline around the tracker."""
 
-    # Zenoh FIFO in front of the worker thread (samples); when full, Zenoh holds the publishers back. A
-    # queued sample keeps its receive buffer (a 16 KiB batch shared with its neighbours, or a message up to
-    # the session's limit) alive: at most this many, and fewer where that would pin more than 128 MiB
-    # (runtime.edge.zenoh_config.queue_capacity: 8192 with the default payload limit). 8192 is 0.17 s of
-    # 100 drones, 17 s of one (measured before the budget: 65536 queued samples of 100 overloaded drones
+    # Zenoh FIFO in front of the worker thread (samples); when full, Zenoh holds the publishers back. A queued
+    # sample keeps its receive buffer (a 16 KiB batch shared with its neighbours, or a message up to the
+    # session's limit) alive: at most this many, and fewer where that would pin more than 128 MiB
+    # (quadnet.runtime.edge.zenoh_config.queue_capacity: 8192 with the default payload limit). 8192 is 0.17 s
+    # of 100 drones, 17 s of one (measured before the budget: 65536 queued samples of 100 overloaded drones
     # held 700 MB; 60 KB samples with --max-payload-bytes 65536 peaked at 734 MB).
     queue_capacity_messages: int = 16384
     # The worker handles at most this many samples before it runs the models of the epochs they closed ...
@@ -333,7 +335,7 @@ class ServiceSettings:
     # ... and at most this long after the first of them closed (what batching may add to a latency).
     batch_budget_s: float = 0.002
     # A batch longer than this means the worker is behind: it stops building windows ahead of their close
-    # (runtime.edge.tracker.LookAhead) until a batch is this short again.
+    # (quadnet.runtime.edge.tracker.LookAhead) until a batch is this short again.
     look_ahead_max_batch_messages: int = 8
     # onnxruntime intra-op threads: 1 is fastest for one small window a second and leaves a core free.
     onnx_threads: int = 1
@@ -369,7 +371,7 @@ class ServiceSettings:
 
 @dataclass(frozen=True)
 class ViewSettings:
-    """``--foxglove``: the live view's WebSocket server (``runtime.edge.live_view``)."""
+    """``--foxglove``: the live view's WebSocket server (``quadnet.runtime.edge.live_view``)."""
 
     host: str = "127.0.0.1"
     # 0: a free port, which the ready line prints.

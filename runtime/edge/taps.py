@@ -1,10 +1,10 @@
 """Where a run's messages go besides Zenoh: the recording (``--record``) and the live view (``--foxglove``).
 
 The worker calls ``input`` for every input sample the tracker used, ``estimate`` for each published
-PositionEstimate and ``status`` for each DroneStatus; each message goes to both, with the Foxglove
-messages derived from it (``runtime.flightlog.foxglove``, derived once for both). Two clocks per message:
-its log time (the wall clock at handling, never decreasing: the order and timing a replay reproduces) and
-its own time (``OwnClock``). Only a run that records or views imports the foxglove schemas.
+PositionEstimate and ``status`` for each DroneStatus; each message goes to both, with the Foxglove messages
+derived from it (``quadnet.runtime.flightlog.foxglove``, derived once for both). Two clocks per message: its
+log time (the wall clock at handling, never decreasing: the order and timing a replay reproduces) and its own
+time (``OwnClock``). Only a run that records or views imports the foxglove schemas.
 """
 
 from __future__ import annotations
@@ -15,16 +15,16 @@ from typing import TYPE_CHECKING
 
 from google.protobuf.message import Message
 
-from proto.quadnet.v1.messages_pb2 import DroneStatus, GroundTruth, ImuSample, PositionEstimate
-from runtime.core.frames import GeodeticOrigin
-from runtime.core.timebase import nearest_branch_us
-from runtime.core.topics import POSITION_TOPIC, STATUS_TOPIC, TRUTH_TOPIC, imu_topic
-from runtime.edge.live_view import LiveView
-from runtime.edge.recorder import Recorder
-from runtime.flightlog.writer import MAX_TIME_NS
+from quadnet.contract.messages_pb2 import DroneStatus, GroundTruth, ImuSample, PositionEstimate
+from quadnet.runtime.core.frames import GeodeticOrigin
+from quadnet.runtime.core.timebase import nearest_branch_us
+from quadnet.runtime.core.topics import POSITION_TOPIC, STATUS_TOPIC, TRUTH_TOPIC, imu_topic
+from quadnet.runtime.edge.live_view import LiveView
+from quadnet.runtime.edge.recorder import Recorder
+from quadnet.runtime.flightlog.writer import MAX_TIME_NS
 
 if TYPE_CHECKING:
-    from runtime.flightlog.foxglove import FoxgloveTopics
+    from quadnet.runtime.flightlog.foxglove import FoxgloveTopics
 
 
 class OwnClock:
@@ -72,7 +72,7 @@ class OwnClock:
 
 
 def viewer_topics(origin: GeodeticOrigin | None) -> FoxgloveTopics:
-    from runtime.flightlog.foxglove import FoxgloveTopics  # the foxglove schemas: only when asked
+    from quadnet.runtime.flightlog.foxglove import FoxgloveTopics  # the foxglove schemas: only when asked
 
     return FoxgloveTopics(origin)
 

@@ -1,25 +1,25 @@
 """The online tracker: one sample at a time in, each closed epoch's model input out. It never runs a model.
 
-Time base (``runtime.core.timebase``, distrusted by ``runtime.edge.clocks``): each IMU's ``sensor_time_us``
-on one common clock, in seconds from the first sample. Arrival order does not matter across IMUs, only each
-IMU's own clock. Epoch k's window starts at k * window_s; it closes when every IMU still delivering has a
-sample at or past the window's last grid time, or once the majority of the IMUs' clocks are
+Time base (``quadnet.runtime.core.timebase``, distrusted by ``quadnet.runtime.edge.clocks``): each IMU's
+``sensor_time_us`` on one common clock, in seconds from the first sample. Arrival order does not matter across
+IMUs, only each IMU's own clock. Epoch k's window starts at k * window_s; it closes when every IMU still
+delivering has a sample at or past the window's last grid time, or once the majority of the IMUs' clocks are
 ``silence_timeout_s`` past it: the late ones are left out of that epoch and not waited for again until they
-catch up (so a dead or lagging sensor costs the timeout once). An IMU whose window disagrees with the
-others' (``runtime.edge.agreement``) is left out too. The windows and the RDA/ARA rows are
-``runtime.core.windows``', as the trainer's offline evaluation builds them.
+catch up (so a dead or lagging sensor costs the timeout once). An IMU whose window disagrees with the others'
+(``quadnet.runtime.edge.agreement``) is left out too. The windows and the RDA/ARA rows are
+``quadnet.runtime.core.windows``', as the trainer's offline evaluation builds them.
 
 What the tracker produces goes, in order, into its ``out`` list (shared by every tracker of a fleet, so that
-one model call per model serves all the drones of a batch, ``runtime.edge.inference``):
+one model call per model serves all the drones of a batch, ``quadnet.runtime.edge.inference``):
 
 - ``EpochHead``: with look-ahead on and a streaming pair in the models, once every IMU still delivering
-  has reached the window's second-to-last grid time, the epoch's model input less its last column (each
-  IMU's window prefix, ``runtime.edge.lookahead``). The inference stage runs the prefix graphs on it and
+  has reached the window's second-to-last grid time, the epoch's model input less its last column (each IMU's
+  window prefix, ``quadnet.runtime.edge.lookahead``). The inference stage runs the prefix graphs on it and
   keeps their states on the head.
 - ``ClosedEpoch``: at the close, the whole input, and the head it continues when nothing changed since
   (same IMUs, same prefixes); each used IMU's yaw sums for the heading; with the AHRS heading, every IMU's
-  samples since its last epoch. The navigator (``runtime.edge.navigation.navigator``) turns it and the model
-  outputs into the estimate.
+  samples since its last epoch. The navigator (``quadnet.runtime.edge.navigation.navigator``) turns it and the
+  model outputs into the estimate.
 
 GNSS fixes are placed on the IMU clock (their own ``sensor_time_us`` where a replay set it, else the
 majority clock when they arrive) and handed to ``on_truth`` at once (the navigation filter).
@@ -35,16 +35,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.core.heading import YawSums
-from runtime.core.timebase import HALF_WRAP_US, WRAP_US, nearest_branch_us
-from runtime.core.windows import WindowSpec, model_rows, to_model_input
-from runtime.edge.agreement import Agreement, Verdict
-from runtime.edge.clocks import CONFIRMED, NEXT_STEP_US, Clocks
-from runtime.edge.diagnostics import Counters
-from runtime.edge.imu_state import STAGE_LIMIT, ImuState
-from runtime.edge.lookahead import WindowPrefix
-from runtime.edge.ringbuffer import Span
-from runtime.edge.settings import TrackerSettings
+from quadnet.runtime.core.heading import YawSums
+from quadnet.runtime.core.timebase import HALF_WRAP_US, WRAP_US, nearest_branch_us
+from quadnet.runtime.core.windows import WindowSpec, model_rows, to_model_input
+from quadnet.runtime.edge.agreement import Agreement, Verdict
+from quadnet.runtime.edge.clocks import CONFIRMED, NEXT_STEP_US, Clocks
+from quadnet.runtime.edge.diagnostics import Counters
+from quadnet.runtime.edge.imu_state import STAGE_LIMIT, ImuState
+from quadnet.runtime.edge.lookahead import WindowPrefix
+from quadnet.runtime.edge.ringbuffer import Span
+from quadnet.runtime.edge.settings import TrackerSettings
 
 # The IMUs' clocks are checked for drift against each other every this many epochs.
 _DRIFT_EVERY = 5
@@ -129,13 +129,13 @@ class Tracker:
         # (every one dropped at the boundary): flagged in the epoch, as a silent IMU is.
         self._refused: set[int] = set()
         # Per IMU: (its window end's time s, its stamp offset from the IMUs' median, ns) when its drift
-        # baseline began (runtime.edge.tracker._drifting).
+        # baseline began (quadnet.runtime.edge.tracker._drifting).
         self._drift_base: dict[int, tuple[float, float]] = {}
         self._drift_now: dict[int, float] = {}  # the last check's verdict
         self._head: tuple[EpochHead, dict[int, WindowPrefix], Verdict] | None = None
         # The counter readings of the samples a confirmed clock jump let in with the last add_imu (a
-        # recording's decoder writes the held messages then; runtime.edge.codec); None: no confirmation
-        # since its reader last reset it.
+        # recording's decoder writes the held messages then; quadnet.runtime.edge.codec); None: no
+        # confirmation since its reader last reset it.
         self.confirmed_raw_us: list[int] | None = None
         self._advance(0)
 
@@ -175,7 +175,7 @@ class Tracker:
         yaw_deg: float = math.nan,
     ) -> bool:
         """One sample (acc m/s^2, gyr deg/s, the sensor's ENU yaw or NaN), its values already checked
-        (``runtime.edge.codec``); True when it went into the IMU's history (not held, not dropped)."""
+        (``quadnet.runtime.edge.codec``); True when it went into the IMU's history (not held, not dropped)."""
         imu = self._imus.get(imu_id)
         if imu is None:
             if not 1 <= imu_id <= self.settings.max_imus:

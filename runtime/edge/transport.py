@@ -1,6 +1,6 @@
 """The Zenoh adapter: session configuration, protobuf publishers, and the subscriber the worker drains.
 
-The configuration is ``runtime.edge.zenoh_config``'s (safe defaults, a json5 file, the command line).
+The configuration is ``quadnet.runtime.edge.zenoh_config``'s (safe defaults, a json5 file, the command line).
 Sessions are only opened with ``with open_session(...)``, so they close on every exit path (an unclosed
 session keeps the process alive).
 """
@@ -15,9 +15,9 @@ from contextlib import contextmanager
 
 import zenoh
 
-from runtime.core.errors import QuadnetError
-from runtime.core.topics import ENCODING, schema_name
-from runtime.edge.zenoh_config import LOOPBACK, SessionPlan, free_port, plan_session
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.topics import ENCODING, schema_name
+from quadnet.runtime.edge.zenoh_config import LOOPBACK, SessionPlan, free_port, plan_session
 
 __all__ = ["LOOPBACK", "Inbound", "KeyPut", "SessionPlan", "free_port", "open_session", "plan_session"]
 # A client retries its router this often while it waits for it.

@@ -1,7 +1,7 @@
 """The worker thread: the only thread that touches the drones' pipelines.
 
 An IMU key's message is an ``ImuBatch`` where its Zenoh encoding's schema says ``quadnet.v1.ImuBatch``, and
-an ``ImuSample`` otherwise (``runtime.edge.codec`` checks either).
+an ``ImuSample`` otherwise (``quadnet.runtime.edge.codec`` checks either).
 
     Zenoh FIFO --batch--> route each sample to its drone (decoder -> tracker) --> the fleet's outbox -->
     Inference.run (all drones, one call per model) --> each drone's navigator --> publish, record, print
@@ -21,14 +21,14 @@ from collections.abc import Callable
 
 import zenoh
 
-from proto.quadnet.v1.messages_pb2 import DroneStatus, ImuBatch
-from runtime.edge.codec import to_message
-from runtime.edge.fleet import Drone, Fleet, Kind
-from runtime.edge.inference import Inference
-from runtime.edge.navigation.navigator import Estimate
-from runtime.edge.settings import ServiceSettings
-from runtime.edge.taps import Taps
-from runtime.edge.transport import Inbound, encoding_of
+from quadnet.contract.messages_pb2 import DroneStatus, ImuBatch
+from quadnet.runtime.edge.codec import to_message
+from quadnet.runtime.edge.fleet import Drone, Fleet, Kind
+from quadnet.runtime.edge.inference import Inference
+from quadnet.runtime.edge.navigation.navigator import Estimate
+from quadnet.runtime.edge.settings import ServiceSettings
+from quadnet.runtime.edge.taps import Taps
+from quadnet.runtime.edge.transport import Inbound, encoding_of
 
 FLUSH = "flush"
 STOP = "stop"
@@ -47,8 +47,9 @@ class Worker(threading.Thread):
         keep_estimates: bool,
         settings: ServiceSettings,
     ) -> None:
-        """``recorder``: the recording and live view (``runtime.edge.taps``), given every input, estimate and
-        status; ``on_estimate``: called with every estimate after its publish (the console lines)."""
+        """``recorder``: the recording and live view (``quadnet.runtime.edge.taps``), given every input,
+        estimate and status; ``on_estimate``: called with every estimate after its publish (the console
+        lines)."""
         super().__init__(name="quadnet-worker", daemon=True)
         self.inbound = inbound
         self.fleet = fleet
@@ -155,8 +156,8 @@ class Worker(threading.Thread):
         results = self.inference.run(items)
         t1 = time.perf_counter()
         drones = self.fleet.drones
-        # (A drone is evicted only without an epoch under way: runtime.edge.fleet; a result of one that is
-        # gone all the same has nobody to go to.)
+        # (A drone is evicted only without an epoch under way: quadnet.runtime.edge.fleet; a result of one
+        # that is gone all the same has nobody to go to.)
         estimates = [
             drones[r.epoch.drone_id].navigator.finish_epoch(r) for r in results if r.epoch.drone_id in drones
         ]

@@ -21,8 +21,8 @@ from typing import Any
 import json5
 import zenoh
 
-from runtime.core.errors import QuadnetError
-from runtime.edge.settings import ZenohSettings
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.edge.settings import ZenohSettings
 
 LOOPBACK = "127.0.0.1"
 # Far above any contract message (an ImuSample is about 120 bytes), far below Zenoh's 1 GiB default.

@@ -20,10 +20,10 @@ topics (``foxglove_schemas_protobuf``; the project's readers and replays never r
 
 Frames: ``enu`` (x east, y north, z up) and ``ned`` (x north, y east, z down) share the flight's origin;
 ``truth`` and ``estimate`` are bodies with x along the heading and z up (heading only: the estimate has no
-roll or pitch). Positions are converted by ``runtime.core.frames``. Each message's ``timestamp`` is its log
-time (Foxglove looks transforms up by it, on the timeline's clock); the MCAP publish time is the source
-message's own time. A path is at most ``path_max_poses`` poses (the latest), so that a long run does not
-grow each message without bound.
+roll or pitch). Positions are converted by ``quadnet.runtime.core.frames``. Each message's ``timestamp`` is
+its log time (Foxglove looks transforms up by it, on the timeline's clock); the MCAP publish time is the
+source message's own time. A path is at most ``path_max_poses`` poses (the latest), so that a long run does
+not grow each message without bound.
 """
 
 from __future__ import annotations
@@ -49,8 +49,13 @@ from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from google.protobuf.message import Message
 from google.protobuf.timestamp_pb2 import Timestamp
 
-from runtime.core.frames import NED_IN_ENU_QUATERNION, GeodeticOrigin, heading_to_enu_quaternion, ned_to_enu
-from runtime.core.topics import POSITION_TOPIC, STATUS_TOPIC, TRUTH_TOPIC, VIEWER_TOPIC_PREFIX
+from quadnet.runtime.core.frames import (
+    NED_IN_ENU_QUATERNION,
+    GeodeticOrigin,
+    heading_to_enu_quaternion,
+    ned_to_enu,
+)
+from quadnet.runtime.core.topics import POSITION_TOPIC, STATUS_TOPIC, TRUTH_TOPIC, VIEWER_TOPIC_PREFIX
 
 FOXGLOVE_PREFIX = VIEWER_TOPIC_PREFIX
 FRAMES_TOPIC = "foxglove/frames"

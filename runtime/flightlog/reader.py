@@ -1,5 +1,5 @@
 """MCAP flight log reader: the ``flight`` metadata, message counts, decoded messages in log-time order, and
-whole flights as numpy arrays (``runtime.core.flight.FlightLog``). Every failure to read a log is a
+whole flights as numpy arrays (``quadnet.runtime.core.flight.FlightLog``). Every failure to read a log is a
 ``QuadnetError`` naming the file.
 """
 
@@ -24,11 +24,11 @@ from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, get_chunk_data_stream
 from mcap_protobuf.decoder import DecoderFactory
 
-from runtime.core.batches import samples_of, well_formed
-from runtime.core.errors import QuadnetError
-from runtime.core.flight import FlightLog, ImuArrays, TruthArrays
-from runtime.core.topics import TRUTH_TOPIC, VIEWER_TOPIC_PREFIX, imu_id_from_topic
-from runtime.flightlog.metadata import FLIGHT_METADATA, decode_metadata
+from quadnet.runtime.core.batches import samples_of, well_formed
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.flight import FlightLog, ImuArrays, TruthArrays
+from quadnet.runtime.core.topics import TRUTH_TOPIC, VIEWER_TOPIC_PREFIX, imu_id_from_topic
+from quadnet.runtime.flightlog.metadata import FLIGHT_METADATA, decode_metadata
 
 # What a corrupt or truncated file can raise from inside the mcap, zstandard and protobuf libraries.
 READ_ERRORS = (McapError, ValueError, struct.error, zstandard.ZstdError, DecodeError, KeyError, EOFError)

@@ -19,10 +19,10 @@ from mcap.exceptions import McapError
 from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import MAGIC_SIZE, StreamReader, breakup_chunk
 
-from runtime.core.errors import QuadnetError
-from runtime.flightlog.metadata import encode_metadata
-from runtime.flightlog.reader import READ_ERRORS, check_chunk, read_bytes
-from runtime.flightlog.writer import PARTIAL_SUFFIX, FlightLogWriter
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.flightlog.metadata import encode_metadata
+from quadnet.runtime.flightlog.reader import READ_ERRORS, check_chunk, read_bytes
+from quadnet.runtime.flightlog.writer import PARTIAL_SUFFIX, FlightLogWriter
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 RECOVERY_METADATA = "recovery"

@@ -11,9 +11,9 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from runtime.core.errors import QuadnetError
+from quadnet.runtime.core.errors import QuadnetError
 
-LIBRARY = f"{LIBRARY_IDENTIFIER} quadnet-mimu runtime.flightlog"
+LIBRARY = f"{LIBRARY_IDENTIFIER} quadnet-mimu quadnet.runtime.flightlog"
 # One flight (~4 MB of messages) fits in a few chunks; bigger chunks compress a little better.
 CHUNK_SIZE_BYTES = 4 * 1024 * 1024
 

@@ -18,17 +18,17 @@ import threading
 from dataclasses import replace
 from typing import TYPE_CHECKING
 
-from runtime.core.errors import QuadnetError
-from runtime.core.frames import GeodeticOrigin
-from runtime.edge.arguments import zenoh_options, zenoh_settings
-from runtime.edge.process import stop_on_signals
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.frames import GeodeticOrigin
+from quadnet.runtime.edge.arguments import zenoh_options, zenoh_settings
+from quadnet.runtime.edge.process import stop_on_signals
 
 if TYPE_CHECKING:
-    from runtime.mavlink.settings import MavlinkSettings
+    from quadnet.runtime.mavlink.settings import MavlinkSettings
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from runtime.mavlink.settings import DEFAULTS, ESTIMATOR_TYPES, OUTPUTS
+    from quadnet.runtime.mavlink.settings import DEFAULTS, ESTIMATOR_TYPES, OUTPUTS
 
     parser = subparsers.add_parser(
         "mavlink",
@@ -151,7 +151,7 @@ def _need_extra() -> None:
 
 
 def settings_of(args: argparse.Namespace) -> MavlinkSettings:
-    from runtime.mavlink.settings import DEFAULTS
+    from quadnet.runtime.mavlink.settings import DEFAULTS
 
     return replace(
         DEFAULTS,
@@ -175,17 +175,17 @@ def settings_of(args: argparse.Namespace) -> MavlinkSettings:
 
 
 def _say(line: str) -> None:
-    logging.getLogger("runtime.mavlink").info(line)
+    logging.getLogger("quadnet.runtime.mavlink").info(line)
 
 
 def run(args: argparse.Namespace) -> int:
     _need_extra()
-    from runtime.mavlink.transport import parse_connection
+    from quadnet.runtime.mavlink.transport import parse_connection
 
     settings = settings_of(args)
     parse_connection(settings.connection, settings.baud)  # a bad string fails before the session opens
-    from runtime.edge.transport import open_session, plan_session
-    from runtime.mavlink.service import MavlinkService, summary_line
+    from quadnet.runtime.edge.transport import open_session, plan_session
+    from quadnet.runtime.mavlink.service import MavlinkService, summary_line
 
     plan = plan_session(settings.zenoh)
     stop = threading.Event()
@@ -198,7 +198,7 @@ def run(args: argparse.Namespace) -> int:
             f"quadnet/{drone}/position -> {settings.output}{where}"
         )
         final = service.run(stop)
-    from runtime.edge.process import signal_name
+    from quadnet.runtime.edge.process import signal_name
 
     why = f"stopped by {signal_name(caught[0])}" if caught else "stopped"
     _say(f"{why}: {summary_line(final)}")

@@ -24,10 +24,10 @@ os.environ.setdefault("MAVLINK20", "1")  # ODOMETRY (id 331) exists only in MAVL
 
 from pymavlink import mavutil
 
-from runtime.core.frames import GeodeticOrigin
-from runtime.core.topics import TRUTH_TOPIC
-from runtime.flightlog import iter_messages, read_flight_meta
-from runtime.mavlink.geodesy import geodetic_of
+from quadnet.runtime.core.frames import GeodeticOrigin
+from quadnet.runtime.core.topics import TRUTH_TOPIC
+from quadnet.runtime.flightlog import iter_messages, read_flight_meta
+from quadnet.runtime.mavlink.geodesy import geodetic_of
 
 mavutil.set_dialect("ardupilotmega")
 mavlink = mavutil.mavlink

@@ -17,10 +17,10 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from proto.quadnet.v1.messages_pb2 import GroundTruth
-from runtime.core.frames import GeodeticOrigin
-from runtime.mavlink.geodesy import ned_of
-from runtime.mavlink.settings import FixLimits
+from quadnet.contract.messages_pb2 import GroundTruth
+from quadnet.runtime.core.frames import GeodeticOrigin
+from quadnet.runtime.mavlink.geodesy import ned_of
+from quadnet.runtime.mavlink.settings import FixLimits
 
 UINT16_UNKNOWN = 0xFFFF
 FIX_REASONS = (

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pymap3d
 
-from runtime.core.frames import GeodeticOrigin
+from quadnet.runtime.core.frames import GeodeticOrigin
 
 
 def ned_of(

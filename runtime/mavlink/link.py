@@ -21,11 +21,17 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from runtime.core.errors import QuadnetError
-from runtime.mavlink.settings import MavlinkSettings
-from runtime.mavlink.transport import Endpoint, LinkClosed, Transport, open_transport, parse_connection
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.mavlink.settings import MavlinkSettings
+from quadnet.runtime.mavlink.transport import (
+    Endpoint,
+    LinkClosed,
+    Transport,
+    open_transport,
+    parse_connection,
+)
 
-log = logging.getLogger("runtime.mavlink")
+log = logging.getLogger("quadnet.runtime.mavlink")
 # What the service gets (the rest is the link's own business, or ignored).
 FORWARDED = frozenset({"GPS_RAW_INT", "GPS2_RAW", "ATTITUDE"})
 # HEARTBEAT.type values that are not a flight controller even with an autopilot field set.

@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 
 from google.protobuf.message import DecodeError
 
-from proto.quadnet.v1.messages_pb2 import PositionEstimate
-from runtime.mavlink.settings import EstimateLimits
+from quadnet.contract.messages_pb2 import PositionEstimate
+from quadnet.runtime.mavlink.settings import EstimateLimits
 
 MAV_FRAME_LOCAL_NED = 1
 MAV_FRAME_BODY_FRD = 12

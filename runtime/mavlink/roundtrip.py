@@ -1,4 +1,5 @@
-"""``python -m runtime.mavlink.roundtrip``: the closed loop on this machine, end to end, and its latency.
+"""``python -m quadnet.runtime.mavlink.roundtrip``: the closed loop on this machine, end to end, and its
+latency.
 
     emulated autopilot -GPS_RAW_INT/UDP-> runtime mavlink -truth/Zenoh-> runtime <-IMU/Zenoh- runtime replay
     emulated autopilot <-ODOMETRY/UDP-    runtime mavlink <-position/Zenoh- runtime
@@ -29,15 +30,15 @@ from typing import Any
 
 import numpy as np
 
-from proto.quadnet.v1.messages_pb2 import GroundTruth, MavlinkStatus, PositionEstimate
-from runtime.core.errors import QuadnetError
-from runtime.core.topics import POSITION_TOPIC, TRUTH_TOPIC, imu_id_from_topic, key
-from runtime.edge.diagnostics import read_record
-from runtime.edge.settings import ZenohSettings
-from runtime.edge.transport import free_port, open_session, plan_session
-from runtime.flightlog import FlightLogWriter, iter_messages, read_flight_meta
-from runtime.mavlink.emulation import EmulatedAutopilot, FixScript, TruthFix, flight_fixes
-from runtime.mavlink.service import MAVLINK_STATUS_TOPIC
+from quadnet.contract.messages_pb2 import GroundTruth, MavlinkStatus, PositionEstimate
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.topics import POSITION_TOPIC, TRUTH_TOPIC, imu_id_from_topic, key
+from quadnet.runtime.edge.diagnostics import read_record
+from quadnet.runtime.edge.settings import ZenohSettings
+from quadnet.runtime.edge.transport import free_port, open_session, plan_session
+from quadnet.runtime.flightlog import FlightLogWriter, iter_messages, read_flight_meta
+from quadnet.runtime.mavlink.emulation import EmulatedAutopilot, FixScript, TruthFix, flight_fixes
+from quadnet.runtime.mavlink.service import MAVLINK_STATUS_TOPIC
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -53,12 +54,12 @@ def free_udp_port() -> int:
 
 
 class Child:
-    """``python -m runtime.cli ARGS``, its output lines collected as they come."""
+    """``python -m quadnet.runtime.cli ARGS``, its output lines collected as they come."""
 
     def __init__(self, args: Sequence[str]) -> None:
         self.args = list(args)
         self.proc = subprocess.Popen(
-            [sys.executable, "-u", "-m", "runtime.cli", *self.args],
+            [sys.executable, "-u", "-m", "quadnet.runtime.cli", *self.args],
             cwd=ROOT,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
@@ -326,7 +327,7 @@ def figure_lines(run: LoopRun) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m runtime.mavlink.roundtrip", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m quadnet.runtime.mavlink.roundtrip", description=__doc__)
     parser.add_argument("--flight", type=Path, default=ROOT / "data/flights/horizontal/path_04.mcap")
     parser.add_argument("--models", type=Path, default=ROOT / "models")
     parser.add_argument("--speed", type=float, default=1.0, help="replay speed (default 1: real time)")

@@ -19,21 +19,21 @@ from typing import Any
 
 import zenoh
 
-from proto.quadnet.v1.messages_pb2 import GroundTruth, MavlinkStatus
-from runtime.core.topics import POSITION_TOPIC, TRUTH_TOPIC, key
-from runtime.edge.transport import proto_publisher
-from runtime.mavlink.fixes import PRIMARY, SECONDARY, FixBoundary
-from runtime.mavlink.link import Link, mavlink
-from runtime.mavlink.odometry import (
+from quadnet.contract.messages_pb2 import GroundTruth, MavlinkStatus
+from quadnet.runtime.core.topics import POSITION_TOPIC, TRUTH_TOPIC, key
+from quadnet.runtime.edge.transport import proto_publisher
+from quadnet.runtime.mavlink.fixes import PRIMARY, SECONDARY, FixBoundary
+from quadnet.runtime.mavlink.link import Link, mavlink
+from quadnet.runtime.mavlink.odometry import (
     MAV_FRAME_BODY_FRD,
     MAV_FRAME_LOCAL_NED,
     EstimateBoundary,
     Pose,
     Propagator,
 )
-from runtime.mavlink.settings import ESTIMATOR_TYPES, MavlinkSettings
+from quadnet.runtime.mavlink.settings import ESTIMATOR_TYPES, MavlinkSettings
 
-log = logging.getLogger("runtime.mavlink")
+log = logging.getLogger("quadnet.runtime.mavlink")
 MAVLINK_STATUS_TOPIC = "mavlink/status"
 NAN = math.nan
 # An estimate within this long: the heartbeat says MAV_STATE_ACTIVE (else STANDBY).

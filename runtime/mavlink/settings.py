@@ -5,9 +5,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from runtime.core.errors import QuadnetError
-from runtime.core.frames import GeodeticOrigin
-from runtime.edge.settings import TrackerSettings, ZenohSettings
+from quadnet.runtime.core.errors import QuadnetError
+from quadnet.runtime.core.frames import GeodeticOrigin
+from quadnet.runtime.edge.settings import TrackerSettings, ZenohSettings
 
 OUTPUTS = ("odometry", "vision")
 # MAV_ESTIMATOR_TYPE names PX4 routes into its external-vision fusion (mavlink_receiver: VISION, VIO and

@@ -17,7 +17,7 @@ import socket
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from runtime.core.errors import QuadnetError
+from quadnet.runtime.core.errors import QuadnetError
 
 UDP_MAX_BYTES = 65_535
 STREAM_READ_BYTES = 16_384

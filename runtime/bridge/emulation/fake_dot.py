@@ -25,10 +25,10 @@ from bumble.core import UUID, AdvertisingData
 from bumble.device import Device
 from bumble.gatt import Characteristic, CharacteristicValue, Service
 
-from runtime.bridge import protocol as P
+from quadnet.runtime.bridge import protocol as P
 
 if TYPE_CHECKING:
-    from runtime.bridge.emulation.world import World
+    from quadnet.runtime.bridge.emulation.world import World
 
 WRAP = 1 << 32
 SYNC_PERIOD_S = 12.0  # XD0506P 5.3.5: "about 12 seconds to finish the sync period"

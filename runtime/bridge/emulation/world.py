@@ -33,10 +33,10 @@ from typing import Any
 import numpy as np
 from bumble.link import LocalLink
 
-from runtime.bridge.emulation.backend import BumbleBleakClient, BumbleBleakScanner, make_device
-from runtime.bridge.emulation.fake_dot import FakeDot, Faults, Rows, SensorClock
-from runtime.bridge.sensor import BleBackend
-from runtime.core.errors import QuadnetError
+from quadnet.runtime.bridge.emulation.backend import BumbleBleakClient, BumbleBleakScanner, make_device
+from quadnet.runtime.bridge.emulation.fake_dot import FakeDot, Faults, Rows, SensorClock
+from quadnet.runtime.bridge.sensor import BleBackend
+from quadnet.runtime.core.errors import QuadnetError
 
 # The four DOTs of the recorded sessions (data/xsens metadata).
 MACS = ("D4:22:CD:00:3E:BC", "D4:22:CD:00:3B:0C", "D4:22:CD:00:3E:D6", "D4:22:CD:00:42:17")
@@ -99,8 +99,8 @@ def _quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def rows_from_log(path: str | Path, every: int = 2, seconds: float | None = None) -> dict[int, Rows]:
     """Each ``imu/K`` of a flight log as rows: every ``every``-th sample (plain decimation: real rows, 2
     makes 120 Hz 60 Hz), the first ``seconds`` of flight; SampleTimeFine unwrapped on one branch."""
-    from runtime.core.timebase import imu_clocks_us
-    from runtime.flightlog import read_flight
+    from quadnet.runtime.core.timebase import imu_clocks_us
+    from quadnet.runtime.flightlog import read_flight
 
     flight = read_flight(path)
     clocks = imu_clocks_us(flight)

@@ -3,7 +3,7 @@
 The angle between the model's frame and the true course is strongly non-linear for a filter that starts
 from nothing (the sensors' yaws differ by 30-60 deg, a flight may go tail-first), so the filter does not
 learn it from scratch: over the first epochs with fixes at both ends, with D_k the fixes' displacement
-(interpolated at the epoch's start and end) and M_k the model's (``runtime.edge.navigation.motion``),
+(interpolated at the epoch's start and end) and M_k the model's (``quadnet.runtime.edge.navigation.motion``),
 
     g = sum D conj(M) / sum |M|^2
 
@@ -11,7 +11,7 @@ gives the angle arg g and the speed scale |g| (DATA.md: no single fix's course i
 squares over epochs is the best constant), with the variance of a least squares whose epoch noise is the
 model's own variance (scaled: the epochs' errors are correlated). The scale's prior (1 +- its sigma) pulls
 a short window's scale towards 1; on vertical flights the mean up error gives the up-rate bias the same way.
-Then the filter (``runtime.edge.navigation.state``) takes over and refines all of them fix by fix.
+Then the filter (``quadnet.runtime.edge.navigation.state``) takes over and refines all of them fix by fix.
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ import cmath
 import math
 from dataclasses import dataclass
 
-from runtime.edge.navigation.motion import EpochMotion
-from runtime.edge.settings import NavigationSettings
+from quadnet.runtime.edge.navigation.motion import EpochMotion
+from quadnet.runtime.edge.settings import NavigationSettings
 
 # Below this aligned displacement the fixes say nothing about the course (as the 5 s alignment had it).
 MIN_ALIGNMENT_DISPLACEMENT_M = 0.5

@@ -8,7 +8,7 @@ the vertical height model's (better on climbs than the vector's own), with the v
 
 from __future__ import annotations
 
-from runtime.edge.navigation.motion import EpochMotion, rotated
+from quadnet.runtime.edge.navigation.motion import EpochMotion, rotated
 
 
 def vector_motion(

@@ -7,8 +7,8 @@ tail-first; the filter's angle learns the mean, not the swing); the height chang
 
 from __future__ import annotations
 
-from runtime.edge.navigation.motion import EpochMotion, rotated
-from runtime.edge.settings import NavigationSettings
+from quadnet.runtime.edge.navigation.motion import EpochMotion, rotated
+from quadnet.runtime.edge.settings import NavigationSettings
 
 
 def distance_motion(

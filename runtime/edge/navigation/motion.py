@@ -1,10 +1,11 @@
 """One epoch's motion as the filter propagates it: the models' displacement in NED before the calibration.
 
-Both paths give the same thing (``runtime.edge.navigation.displacement`` the displacement model's vector,
-``runtime.edge.navigation.distance`` the scalar distance along the heading): the epoch's planar displacement
-M = b exp(i psi) (north + i east, b = forward - i left in the frame of the runtime's relative heading psi),
-its covariance in NED, and the up change with its variance. The filter (``runtime.edge.navigation.state``)
-turns M into the position's step with its calibration: scale * exp(i angle) * M.
+Both paths give the same thing (``quadnet.runtime.edge.navigation.displacement`` the displacement model's
+vector, ``quadnet.runtime.edge.navigation.distance`` the scalar distance along the heading): the epoch's
+planar displacement M = b exp(i psi) (north + i east, b = forward - i left in the frame of the runtime's
+relative heading psi), its covariance in NED, and the up change with its variance. The filter
+(``quadnet.runtime.edge.navigation.state``) turns M into the position's step with its calibration: scale *
+exp(i angle) * M.
 """
 
 from __future__ import annotations

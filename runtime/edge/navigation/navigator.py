@@ -1,12 +1,12 @@
 """One drone's navigation: a closed epoch and its model outputs -> heading, the filter's step, estimate.
 
-The heading is the sensors' own (``runtime.core.heading.SensorHeading`` on each used IMU's yaw sums) or,
-with ``--heading ahrs``, an imufusion AHRS per IMU fed every sample once (the tracker hands them over at
+The heading is the sensors' own (``quadnet.runtime.core.heading.SensorHeading`` on each used IMU's yaw sums)
+or, with ``--heading ahrs``, an imufusion AHRS per IMU fed every sample once (the tracker hands them over at
 each close): the relative heading psi the models' frame turns with. The epoch's motion is the displacement
-model's vector (``runtime.edge.navigation.displacement``) or, on the scalar path, the distance along psi
-(``runtime.edge.navigation.distance``); both propagate the one navigation filter
-(``runtime.edge.navigation.state``), which fuses the GNSS fixes (``add_truth``) as they come. Epochs must come
-in order, as the tracker closes them.
+model's vector (``quadnet.runtime.edge.navigation.displacement``) or, on the scalar path, the distance along
+psi (``quadnet.runtime.edge.navigation.distance``); both propagate the one navigation filter
+(``quadnet.runtime.edge.navigation.state``), which fuses the GNSS fixes (``add_truth``) as they come. Epochs
+must come in order, as the tracker closes them.
 """
 
 from __future__ import annotations
@@ -17,18 +17,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from runtime.core.heading import AhrsHeading, SensorHeading, wrap_deg
-from runtime.core.scoring import Track
-from runtime.core.windows import WindowSpec
-from runtime.edge.diagnostics import Counters
-from runtime.edge.navigation.displacement import vector_motion
-from runtime.edge.navigation.distance import distance_motion
-from runtime.edge.navigation.state import INITIALIZING, NavigationFilter, Snapshot
-from runtime.edge.settings import TrackerSettings
-from runtime.edge.tracker import ClosedEpoch
+from quadnet.runtime.core.heading import AhrsHeading, SensorHeading, wrap_deg
+from quadnet.runtime.core.scoring import Track
+from quadnet.runtime.core.windows import WindowSpec
+from quadnet.runtime.edge.diagnostics import Counters
+from quadnet.runtime.edge.navigation.displacement import vector_motion
+from quadnet.runtime.edge.navigation.distance import distance_motion
+from quadnet.runtime.edge.navigation.state import INITIALIZING, NavigationFilter, Snapshot
+from quadnet.runtime.edge.settings import TrackerSettings
+from quadnet.runtime.edge.tracker import ClosedEpoch
 
 if TYPE_CHECKING:
-    from runtime.edge.inference import EpochOutput, ModelSet
+    from quadnet.runtime.edge.inference import EpochOutput, ModelSet
 
 NAN3 = (math.nan, math.nan, math.nan)
 
@@ -75,7 +75,7 @@ class Estimate:
 
 
 def track_of(estimates: list[Estimate]) -> Track:
-    """The valid estimates as arrays, for ``runtime.core.scoring.evaluate``."""
+    """The valid estimates as arrays, for ``quadnet.runtime.core.scoring.evaluate``."""
     valid = [e for e in estimates if e.valid]
 
     def col(name: str) -> np.ndarray:
@@ -161,7 +161,8 @@ class Navigator:
         return self._ahrs.epoch(yaw_by_imu)
 
     def finish_epoch(self, r: EpochOutput) -> Estimate:
-        """The estimate of one epoch's model outputs (``runtime.edge.inference``), on the models' path."""
+        """The estimate of one epoch's model outputs (``quadnet.runtime.edge.inference``), on the models'
+        path."""
         if r.vector is None:
             return self.finish(r.epoch, r.outputs["distance"], r.outputs.get("height", 0.0), r.streamed)
         return self.finish_vector(r.epoch, r.vector, r.outputs.get("height"), r.streamed)

@@ -5,21 +5,22 @@ State, at each epoch's end (NED, from the flight start):
     planar   x = [north m, east m, angle rad, log scale]     covariance P (4 x 4)
     vertical y = [down m, up-rate bias m/s]                   covariance (2 x 2)
 
-The planar and vertical parts share nothing (neither the propagation nor a fix couples them), so they are
-kept apart: the same filter at a fraction of the cost, written out in Python floats (a 4 x 4 covariance is
-where numpy's per-call cost exceeds the arithmetic). Each epoch's motion (``runtime.edge.navigation.motion``:
-the displacement model's vector, or the scalar distance along the heading) propagates it, TLIO- and
-AirIO-style, with its covariance as the process noise:
+The planar and vertical parts share nothing (neither the propagation nor a fix couples them), so they are kept
+apart: the same filter at a fraction of the cost, written out in Python floats (a 4 x 4 covariance is where
+numpy's per-call cost exceeds the arithmetic). Each epoch's motion
+(``quadnet.runtime.edge.navigation.motion``: the displacement model's vector, or the scalar distance along the
+heading) propagates it, TLIO- and AirIO-style, with its covariance as the process noise:
 
     north + i east += exp(log scale + i angle) * M,     down -= up + bias * dt,
 
 so the Jacobians are d/d angle = i * step and d/d log scale = step; angle, log scale and bias walk randomly.
-Each epoch's fixes then update it (``runtime.edge.navigation.gnss``). The phases, as ``source`` says them:
+Each epoch's fixes then update it (``quadnet.runtime.edge.navigation.gnss``). The phases, as ``source`` says
+them:
 
 - "initializing": no fix yet. The angle is the sensors' own heading at start (``no_fix_angle_sigma_deg``),
   the scale 1, the position from the origin: the runtime without GNSS, as before.
 - the first fixes anchor the position; until the calibration's closed-form start
-  (``runtime.edge.navigation.alignment``) has enough epochs, the fixes move the position only;
+  (``quadnet.runtime.edge.navigation.alignment``) has enough epochs, the fixes move the position only;
 - then the filter proper: every fix refines position, angle, scale and up rate ("gnss"), and when fixes
   stop it dead-reckons from that state with its covariance growing ("dead_reckoning"); the first fix fused
   after that re-anchors it (``reset_counter``).
@@ -30,11 +31,18 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from runtime.edge.diagnostics import Counters
-from runtime.edge.navigation.alignment import Alignment, Calibration
-from runtime.edge.navigation.gnss import EpochHistory, FixBuffer, Measurement, chi2, combine, consistent
-from runtime.edge.navigation.motion import EpochMotion
-from runtime.edge.settings import NavigationSettings
+from quadnet.runtime.edge.diagnostics import Counters
+from quadnet.runtime.edge.navigation.alignment import Alignment, Calibration
+from quadnet.runtime.edge.navigation.gnss import (
+    EpochHistory,
+    FixBuffer,
+    Measurement,
+    chi2,
+    combine,
+    consistent,
+)
+from quadnet.runtime.edge.navigation.motion import EpochMotion
+from quadnet.runtime.edge.settings import NavigationSettings
 
 INITIALIZING, GNSS, DEAD_RECKONING = "initializing", "gnss", "dead_reckoning"
 _EPS_S = 1e-6
