@@ -5,6 +5,7 @@ status (0 done, 2 usage or input, 130 SIGINT before the end) through the real en
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import signal
 import subprocess
@@ -154,14 +155,17 @@ def test_sigint_interrupts_a_trainer_command_with_130(tmp_path: Path) -> None:
     args = ["train", "D1", "distance", "--config", "tiny", "--epochs", "500", "--runs", str(tmp_path)]
     args += ["--flights", str(flights.parent)]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "quadnet.trainer.cli", *args], cwd=ROOT, stderr=subprocess.PIPE, text=True
+        [sys.executable, "-m", "quadnet.trainer.cli", *args], cwd=ROOT, stderr=subprocess.PIPE
     )
-    err: list[str] = []
-    reader = threading.Thread(target=lambda: err.extend(iter(lambda: proc.stderr.read(1), "")), daemon=True)
+    err: list[bytes] = []
+    # Whole chunks, not a character a call: in a full suite the reader competes for the GIL with other tests'
+    # threads, and a reader that falls behind sees the progress bar after the tiny training's early stop.
+    fd = proc.stderr.fileno()
+    reader = threading.Thread(target=lambda: err.extend(iter(lambda: os.read(fd, 65536), b"")), daemon=True)
     reader.start()
     try:
         deadline = time.monotonic() + 60
-        while "train distance" not in "".join(err):  # its progress bar: training has started
+        while b"train distance" not in b"".join(err):  # its progress bar: training has started
             assert time.monotonic() < deadline and proc.poll() is None, "".join(err)
             time.sleep(0.05)
         proc.send_signal(signal.SIGINT)
@@ -170,5 +174,5 @@ def test_sigint_interrupts_a_trainer_command_with_130(tmp_path: Path) -> None:
         if proc.poll() is None:
             proc.kill()
     reader.join(5)
-    text = "".join(err)
+    text = b"".join(err).decode(errors="replace")
     assert text.rstrip().endswith("trainer: interrupted") and "Traceback" not in text, text

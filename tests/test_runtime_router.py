@@ -330,8 +330,9 @@ def test_mutual_tls_and_access_control_with_the_shipped_configs(tmp_path: Path) 
     finally:
         for p in procs:
             p.kill()
-    # Every message of the flight (its 19,202 IMU samples in batches, its truth fixes), through mTLS.
-    assert inputs(got) == published > 3000
+    # Every message of the flight (its 19,202 IMU samples in batches of at most 8, the truth fixes of its
+    # first 5 s), through mTLS.
+    assert inputs(got) == published > 19_202 // 8
     assert got["quadnet/drone1/position"] == counters_of(rt)["estimates"] >= 39  # not the bridge's 5
     assert got["quadnet/rogue/position"] == got["quadnet/rogue/status"] == 5, dict(got)
     assert got.get("quadnet/rogue/imu/1", 0) == got.get("quadnet/rogue/bridge/status", 0) == 0, dict(got)
