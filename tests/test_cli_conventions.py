@@ -154,8 +154,13 @@ def test_sigint_interrupts_a_trainer_command_with_130(tmp_path: Path) -> None:
         (flights / f"path_{p:02d}.mcap").symlink_to(need_flight(HORIZONTAL_04.parent / f"path_{p:02d}.mcap"))
     args = ["train", "D1", "distance", "--config", "tiny", "--epochs", "500", "--runs", str(tmp_path)]
     args += ["--flights", str(flights.parent)]
+    # SIGINT as a terminal delivers it: a suite started in the background by a non-interactive shell runs
+    # with SIGINT ignored, which a child inherits (and Python then installs no KeyboardInterrupt for it).
     proc = subprocess.Popen(
-        [sys.executable, "-m", "quadnet.trainer.cli", *args], cwd=ROOT, stderr=subprocess.PIPE
+        [sys.executable, "-m", "quadnet.trainer.cli", *args],
+        cwd=ROOT,
+        stderr=subprocess.PIPE,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     err: list[bytes] = []
     # Whole chunks, not a character a call: in a full suite the reader competes for the GIL with other tests'
