@@ -95,7 +95,13 @@ def test_faults_dropped_link_loss_stall_wrap_reboot_refused_sync_battery_power_o
         await at(6.5, "stall", lambda: asyncio.sleep(0, setattr(f1.faults, "drop_next", 90)))  # 1.5 s silent
         await at(8.5, "power_off", f4.power_off)
         await reboot
-        await world.clock.sleep_until(t0 + 11.0)
+        # The stall's reconnect (a busy machine can push the whole schedule late): waited for, within the
+        # session's 16 s of rows, not assumed by a fixed end.
+        while world.clock.now() < t0 + 14.0 and not (
+            bridge.stats[1].reconnects >= 2 and bridge.stats[1].state == State.STATE_STREAMING
+        ):
+            await asyncio.sleep(0.02)
+        await world.clock.sleep_until(max(t0 + 11.0, world.clock.now() + 0.5))
         await world.clock.sleep(0)
 
     with collector(DRONE) as sub:

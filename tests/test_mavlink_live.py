@@ -231,7 +231,10 @@ def test_a_fix_after_the_outage_reanchors_with_a_bumped_reset_counter(loop: Loop
     before, _through, after = _outage_epochs(loop)
     resets = {m.time_usec: m.reset_counter for _t, m in loop.odometry}
     assert resets[after[-1].window_end_ns // 1000] > resets[before[-1].window_end_ns // 1000]
-    assert after[-1].source == "gnss"
+    # The fixes fused again after the return (the flight's last epoch may close after its last fix: a
+    # replay's fixes end with the log, so that one may say dead_reckoning).
+    sources = [p.source for p in after]
+    assert sources and all(s == "gnss" for s in sources[:-1]), sources
 
 
 @needs_filter
